@@ -1,0 +1,54 @@
+"""fg_refine: decentralized, uncertainty-aware 3D position refinement for UAV swarms.
+
+Each UAV refines its own position with a small GTSAM factor graph: a prior from its local fix and
+a range factor to each trusted neighbour's reported position (Alamleh and Pulatov, "Uncertainty-
+Aware 3D Position Refinement for Multi-UAV Systems"). All distances are metres, covariances m^2,
+times seconds.
+
+    >>> import numpy as np, fg_refine as fr
+    >>> prior = fr.Prior([10.0, 5.0, 20.0], np.diag([4.0, 4.0, 9.0]))
+    >>> nbs = [fr.Neighbour(1, [20.0, 5.0, 20.0], 9.0, 0.5)]
+    >>> state = fr.refine_uav(prior, nbs)
+    >>> bool(state.position[0] > 10.0)
+    True
+"""
+
+from .config import COVARIANCE_RULES, KERNELS, NodeConfig, RefineConfig, TrustConfig
+from .errors import FgRefineError
+from .links import (
+    PrrWindow,
+    distance_quality,
+    link_quality,
+    rssi_quality,
+    select_neighbours,
+)
+from .node import MODES, NodeStep, UavNode
+from .refine import refine_uav
+from .trust import TrustTracker, TrustUpdate
+from .types import Neighbour, NeighbourId, Prior, RefinedState
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "COVARIANCE_RULES",
+    "KERNELS",
+    "MODES",
+    "FgRefineError",
+    "Neighbour",
+    "NeighbourId",
+    "NodeConfig",
+    "NodeStep",
+    "Prior",
+    "PrrWindow",
+    "RefineConfig",
+    "RefinedState",
+    "TrustConfig",
+    "TrustTracker",
+    "TrustUpdate",
+    "UavNode",
+    "distance_quality",
+    "link_quality",
+    "refine_uav",
+    "rssi_quality",
+    "select_neighbours",
+]

@@ -1,0 +1,100 @@
+"""Input checks shared by the public types (internal).
+
+All distances are metres, covariances m^2, times seconds. Each checker returns a cleaned value
+(float64 arrays are copied and made read-only, so a caller's array is never aliased or changed)
+or raises :class:`~fg_refine.errors.FgRefineError` naming the argument.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .errors import FgRefineError
+
+#: Relative tolerance for the symmetry check of a covariance: |C - C^T| <= tol * max|C|.
+SYMMETRY_RTOL = 1e-8
+
+
+def _short(value: Any) -> str:
+    text = np.array2string(np.asarray(value), precision=6, threshold=12) if isinstance(
+        value, np.ndarray | list | tuple
+    ) else repr(value)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+def position3(name: str, value: Any) -> np.ndarray:
+    """A finite 3-vector in metres, as a read-only float64 copy."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise FgRefineError(f"{name} must be a 3-vector of metres, got {_short(value)}") from exc
+    if arr.shape != (3,):
+        raise FgRefineError(f"{name} must have shape (3,), got shape {arr.shape}: {_short(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise FgRefineError(f"{name} must be finite, got {_short(arr)}")
+    arr.flags.writeable = False
+    return arr
+
+
+def covariance3(name: str, value: Any) -> np.ndarray:
+    """A finite, symmetric, positive-definite 3x3 matrix (m^2), symmetrised, read-only copy."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise FgRefineError(f"{name} must be a 3x3 covariance in m^2, got {_short(value)}") from exc
+    if arr.shape != (3, 3):
+        raise FgRefineError(f"{name} must have shape (3, 3), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise FgRefineError(f"{name} must be finite, got {_short(arr)}")
+    scale = float(np.max(np.abs(arr)))
+    asym = float(np.max(np.abs(arr - arr.T)))
+    if asym > SYMMETRY_RTOL * max(scale, 1e-300):
+        raise FgRefineError(
+            f"{name} must be symmetric, got max |C - C^T| = {asym:.3g} for {_short(arr)}"
+        )
+    arr = 0.5 * (arr + arr.T)
+    try:
+        np.linalg.cholesky(arr)
+    except np.linalg.LinAlgError:
+        eig = np.linalg.eigvalsh(arr)
+        raise FgRefineError(
+            f"{name} must be positive definite, got eigenvalues {_short(eig)}"
+        ) from None
+    arr.flags.writeable = False
+    return arr
+
+
+def real(name: str, value: Any, *, low: float | None = None, high: float | None = None,
+         low_open: bool = False, high_open: bool = False, allow_inf: bool = False) -> float:
+    """A real number inside [low, high] (ends open where asked); NaN never passes."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise FgRefineError(f"{name} must be a real number, got {value!r}")
+    x = float(value)
+    if math.isnan(x) or (math.isinf(x) and not allow_inf):
+        raise FgRefineError(f"{name} must be finite, got {value!r}")
+    if low is not None and (x < low or (low_open and x == low)):
+        bound = f"> {low}" if low_open else f">= {low}"
+        raise FgRefineError(f"{name} must be {bound}, got {value!r}")
+    if high is not None and (x > high or (high_open and x == high)):
+        bound = f"< {high}" if high_open else f"<= {high}"
+        raise FgRefineError(f"{name} must be {bound}, got {value!r}")
+    return x
+
+
+def integer(name: str, value: Any, *, low: int | None = None) -> int:
+    """An integer (bool refused) no smaller than ``low``."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise FgRefineError(f"{name} must be an integer, got {value!r}")
+    if low is not None and value < low:
+        raise FgRefineError(f"{name} must be >= {low}, got {value!r}")
+    return int(value)
+
+
+def choice(name: str, value: Any, options: tuple[str, ...]) -> str:
+    """One of a fixed set of strings."""
+    if value not in options:
+        raise FgRefineError(f"{name} must be one of {', '.join(options)}; got {value!r}")
+    return value

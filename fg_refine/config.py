@@ -1,0 +1,185 @@
+"""Validated configuration of the refinement (Algorithm 1), trust (Algorithm 3) and the per-UAV
+node (Algorithm 2, neighbour selection).
+
+Each class has ``paper()``: the settings of the published method (paper-scenario.md). The class
+defaults are this toolkit's current default method. Invalid values raise
+:class:`~fg_refine.errors.FgRefineError` naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+
+from . import _validation as v
+from .errors import FgRefineError
+
+__all__ = ["KERNELS", "COVARIANCE_RULES", "RefineConfig", "TrustConfig", "NodeConfig"]
+
+#: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
+KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851}
+
+#: ``damped``: Sigma^ = (H + eps I)^-1 with H the normal matrix of the last linearisation
+#: (Algorithm 1 line 13, the published rule). ``marginal``: Sigma^ = H(p^)^-1, the marginal
+#: covariance of x at the returned estimate (neighbour positions held fixed), no damping.
+COVARIANCE_RULES = ("damped", "marginal")
+
+
+class _Validated:
+    """Shared ``replace`` for the frozen configs below."""
+
+    def replace(self, **changes):
+        names = {f.name for f in fields(self)}  # type: ignore[arg-type]
+        unknown = sorted(set(changes) - names)
+        if unknown:
+            raise FgRefineError(
+                f"{type(self).__name__} has no field {unknown[0]!r}; fields are {sorted(names)}"
+            )
+        return replace(self, **changes)  # type: ignore[type-var]
+
+
+@dataclass(frozen=True)
+class RefineConfig(_Validated):
+    """Gauss-Newton refinement of one UAV's position (Algorithm 1).
+
+    Fields
+    ------
+    max_iterations : I, the iteration limit (>= 1).
+    step_tolerance_m : stop once ||Delta||_2 < this (metres, > 0).
+    damping : eps >= 0, added to the normal matrix in every step, (H + eps I) Delta = -g,
+        and (for the ``damped`` rule) to the covariance.
+    prior_jitter_m2 : added to the prior covariance diagonal before inversion, (Sigma~ + j I)^-1.
+    kernel : robust kernel on the range factors: ``none``, ``huber``, ``cauchy`` or ``tukey``.
+    kernel_param : the kernel's threshold in sigmas; None takes the kernel's default (KERNELS).
+    covariance_rule : ``damped`` or ``marginal`` (see COVARIANCE_RULES).
+    coincident_tol_m : a neighbour closer than this to the iterate is skipped in that step (its
+        range Jacobian is undefined there).
+    keep_best : on a solve that does not converge, return the lowest-cost iterate (True) or the
+        last finite one (False, the published rule).
+    """
+
+    max_iterations: int = 20
+    step_tolerance_m: float = 1e-6
+    damping: float = 0.0
+    prior_jitter_m2: float = 0.0
+    kernel: str = "none"
+    kernel_param: float | None = None
+    covariance_rule: str = "marginal"
+    coincident_tol_m: float = 1e-8
+    keep_best: bool = True
+
+    def __post_init__(self) -> None:
+        v.integer("RefineConfig.max_iterations", self.max_iterations, low=1)
+        v.real("RefineConfig.step_tolerance_m", self.step_tolerance_m, low=0.0, low_open=True)
+        v.real("RefineConfig.damping", self.damping, low=0.0)
+        v.real("RefineConfig.prior_jitter_m2", self.prior_jitter_m2, low=0.0)
+        v.choice("RefineConfig.kernel", self.kernel, tuple(KERNELS))
+        if self.kernel_param is not None:
+            v.real("RefineConfig.kernel_param", self.kernel_param, low=0.0, low_open=True)
+        v.choice("RefineConfig.covariance_rule", self.covariance_rule, COVARIANCE_RULES)
+        v.real("RefineConfig.coincident_tol_m", self.coincident_tol_m, low=0.0, low_open=True)
+        if not isinstance(self.keep_best, bool):
+            raise FgRefineError(f"RefineConfig.keep_best must be a bool, got {self.keep_best!r}")
+
+    @property
+    def kernel_threshold(self) -> float | None:
+        """The kernel parameter in force (None for ``kernel='none'``)."""
+        if self.kernel == "none":
+            return None
+        return self.kernel_param if self.kernel_param is not None else KERNELS[self.kernel]
+
+    @classmethod
+    def paper(cls) -> RefineConfig:
+        """The published step: I = 6, ||Delta|| < 1e-4 m, eps = 1e-3 in every step and in the
+        covariance (H + 1e-3 I)^-1, prior (Sigma~ + 1e-6 I)^-1, plain least squares."""
+        return cls(max_iterations=6, step_tolerance_m=1e-4, damping=1e-3, prior_jitter_m2=1e-6,
+                   kernel="none", covariance_rule="damped", keep_best=False)
+
+
+@dataclass(frozen=True)
+class TrustConfig(_Validated):
+    """Range-consistency trust (Algorithm 3).
+
+    Fields
+    ------
+    enabled : False gives the "no trust" arm: sbar is fixed at 1, so omega = q and nothing is
+        flagged.
+    lam : lambda > 0, the residual scale of s = exp(-eps^2 / (2 lambda^2)) (eps in sigmas).
+    eta : the EMA memory in [0, 1): sbar(t) = eta sbar(t-1) + (1 - eta) s(t).
+    s_min : flag a neighbour while sbar < s_min, in [0, 1].
+    initial : sbar before a neighbour's first check, in [0, 1].
+    """
+
+    enabled: bool = True
+    lam: float = 2.0
+    eta: float = 0.8
+    s_min: float = 0.2
+    initial: float = 0.8
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise FgRefineError(f"TrustConfig.enabled must be a bool, got {self.enabled!r}")
+        v.real("TrustConfig.lam", self.lam, low=0.0, low_open=True)
+        v.real("TrustConfig.eta", self.eta, low=0.0, high=1.0, high_open=True)
+        v.real("TrustConfig.s_min", self.s_min, low=0.0, high=1.0)
+        v.real("TrustConfig.initial", self.initial, low=0.0, high=1.0)
+
+    @classmethod
+    def paper(cls) -> TrustConfig:
+        """lambda = 2, eta = 0.8, s_min = 0.2, sbar starting at 0.8."""
+        return cls(enabled=True, lam=2.0, eta=0.8, s_min=0.2, initial=0.8)
+
+
+@dataclass(frozen=True)
+class NodeConfig(_Validated):
+    """Everything a :class:`~fg_refine.UavNode` needs (Algorithm 2 around Algorithms 1 and 3).
+
+    Fields
+    ------
+    refine, trust : the configs of Algorithm 1 and Algorithm 3.
+    gamma_boot : covariance inflation (>= 1) for a low-confidence fix (flagged by its stack, or
+        trace(Sigma~) > sigma_max_m2).
+    gamma_loss : covariance inflation (>= 1) of the previous refined state when the fix is missing.
+    sigma_max_m2 : Sigma_max, the trace (m^2) above which a fix counts as low-confidence; inf
+        leaves the decision to ``Prior.low_confidence`` alone.
+    max_age_s : Delta_max, messages older than this (seconds, against ``now``) are discarded.
+    max_neighbours : n, the neighbour budget (top-n by link quality).
+    min_quality : links with quality below this are not used, in [0, 1].
+    no_neighbour_rule : what an epoch with no neighbour left yields. ``prior``: the bootstrapped
+        prior of Algorithm 2, unrefined. ``fix_or_previous`` (published): the raw fix and its
+        covariance if there is one, else the previous refined state, not inflated.
+    """
+
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    trust: TrustConfig = field(default_factory=TrustConfig)
+    gamma_boot: float = 50.0
+    gamma_loss: float = 200.0
+    sigma_max_m2: float = math.inf
+    max_age_s: float = 1.5
+    max_neighbours: int = 6
+    min_quality: float = 0.0
+    no_neighbour_rule: str = "prior"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.refine, RefineConfig):
+            raise FgRefineError(f"NodeConfig.refine must be a RefineConfig, got {self.refine!r}")
+        if not isinstance(self.trust, TrustConfig):
+            raise FgRefineError(f"NodeConfig.trust must be a TrustConfig, got {self.trust!r}")
+        v.real("NodeConfig.gamma_boot", self.gamma_boot, low=1.0)
+        v.real("NodeConfig.gamma_loss", self.gamma_loss, low=1.0)
+        v.real("NodeConfig.sigma_max_m2", self.sigma_max_m2, low=0.0, low_open=True,
+               allow_inf=True)
+        v.real("NodeConfig.max_age_s", self.max_age_s, low=0.0, low_open=True, allow_inf=True)
+        v.integer("NodeConfig.max_neighbours", self.max_neighbours, low=1)
+        v.real("NodeConfig.min_quality", self.min_quality, low=0.0, high=1.0)
+        v.choice("NodeConfig.no_neighbour_rule", self.no_neighbour_rule,
+                 ("prior", "fix_or_previous"))
+
+    @classmethod
+    def paper(cls) -> NodeConfig:
+        """The published node: gamma_boot = 50 (applied to fixes marked low-confidence, i.e. the
+        cold-start epochs), gamma_loss = 200, top 6 neighbours, the published refinement and
+        trust. ``max_age_s = 1.5`` keeps every previous-epoch message (dt = 1 s), as published."""
+        return cls(refine=RefineConfig.paper(), trust=TrustConfig.paper(), gamma_boot=50.0,
+                   gamma_loss=200.0, sigma_max_m2=math.inf, max_age_s=1.5, max_neighbours=6,
+                   min_quality=0.0, no_neighbour_rule="fix_or_previous")

@@ -1,0 +1,220 @@
+"""The per-UAV factor graph and its Gauss-Newton solve: the one place that touches GTSAM.
+
+One unknown, x = p_i (a Point3, key ``X``). Factors (Algorithm 1, in the paper's notation):
+
+* prior:  PriorFactorPoint3(x; p~_i, Gaussian.Covariance(Sigma~_i + j I)),  j = prior jitter;
+* ranges: for each neighbour with omega_ij > 0, RangeFactor3(x, y_j; d^_ij, sigma_ij) with
+  sigma_ij = sigma_d,ij / sqrt(omega_ij), inside noiseModel.Robust when a kernel is set. The
+  neighbour's reported position p^_j is the value of y_j and is held fixed: only x moves.
+
+Each Gauss-Newton step linearises the whole graph with GTSAM at the current x (robust kernels
+reweight the whitened rows there, i.e. IRLS) and keeps the x columns, which is exact because
+Delta y_j = 0:
+
+    H = A_x^T A_x,   A_x^T b = -g,   (H + eps I) Delta = -g,   x <- x + Delta.
+
+``GaussNewtonOptimizer`` cannot add eps I to every step (the published damping) and would need an
+equality constraint per neighbour, so the iteration runs here on GTSAM's own linearisation. The
+refined covariance is (H + eps I)^-1 of the last linearisation (``damped``) or H(x^)^-1 at the
+estimate (``marginal``: the marginal covariance of x with neighbours fixed, what
+``gtsam.Marginals`` returns on the same graph with the neighbours constrained).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+
+from .config import RefineConfig
+from .types import Neighbour, Prior, RefinedState
+
+__all__ = ["X", "build_graph", "solve"]
+
+#: Key of the UAV's own position; neighbour k (0-based) is key k + 1.
+X = 0
+
+_MESTIMATORS = {
+    "huber": gtsam.noiseModel.mEstimator.Huber,
+    "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
+    "tukey": gtsam.noiseModel.mEstimator.Tukey,
+}
+
+
+def _range_noise(sigma_m: float, config: RefineConfig) -> gtsam.noiseModel.Base:
+    """sigma_ij = sigma_d / sqrt(omega) as a 1-D model, robust where a kernel is configured."""
+    base = gtsam.noiseModel.Isotropic.Sigma(1, sigma_m)
+    if config.kernel == "none":
+        return base
+    estimator = _MESTIMATORS[config.kernel].Create(config.kernel_threshold)
+    return gtsam.noiseModel.Robust.Create(estimator, base)
+
+
+def build_graph(
+    prior: Prior, neighbours: Sequence[Neighbour], config: RefineConfig
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The graph of the module docstring and initial values (x at the prior mean).
+
+    ``neighbours`` must all have weight > 0; factor k + 1 is neighbour k's range factor.
+    """
+    graph = gtsam.NonlinearFactorGraph()
+    cov = prior.covariance
+    if config.prior_jitter_m2:
+        cov = cov + config.prior_jitter_m2 * np.eye(3)
+    graph.add(gtsam.PriorFactorPoint3(X, prior.position, gtsam.noiseModel.Gaussian.Covariance(cov)))
+    values = gtsam.Values()
+    values.insert(X, prior.position)
+    for k, nb in enumerate(neighbours, start=1):
+        sigma = nb.range_sigma / math.sqrt(nb.weight)
+        graph.add(gtsam.RangeFactor3(X, k, nb.range, _range_noise(sigma, config)))
+        values.insert(k, nb.position)
+    return graph, values
+
+
+def _normal_equations(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    ordering: gtsam.Ordering,
+    skip_rows: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """H = A_x^T A_x and A_x^T b (= -g) from GTSAM's linearisation at ``values``.
+
+    ``skip_rows``: boolean mask over factors; those factors' rows are dropped (a neighbour
+    coincident with x has an undefined range Jacobian, which GTSAM returns as NaN).
+    """
+    linear = graph.linearize(values)
+    if skip_rows is None:
+        info, eta = linear.hessian(ordering)
+        return info[:3, :3], eta[:3]
+    jac, rhs = linear.jacobian(ordering)
+    # Rows: 3 for the prior, then one per range factor, in factor order.
+    keep = np.concatenate(([True, True, True], ~skip_rows))
+    a_x = jac[keep, :3]
+    return a_x.T @ a_x, a_x.T @ rhs[keep]
+
+
+def _cholesky3(h: list[list[float]], damping: float):
+    """Lower Cholesky factor (l00, l10, l11, l20, l21, l22) of h + damping I for a symmetric 3x3 h,
+    in plain floats (numpy's per-call overhead dwarfs 3x3 arithmetic); None if not positive
+    definite."""
+    a00 = h[0][0] + damping
+    if not a00 > 0.0:
+        return None
+    l00 = math.sqrt(a00)
+    l10 = h[1][0] / l00
+    l20 = h[2][0] / l00
+    d1 = h[1][1] + damping - l10 * l10
+    if not d1 > 0.0:
+        return None
+    l11 = math.sqrt(d1)
+    l21 = (h[2][1] - l20 * l10) / l11
+    d2 = h[2][2] + damping - l20 * l20 - l21 * l21
+    if not d2 > 0.0:
+        return None
+    return l00, l10, l11, l20, l21, math.sqrt(d2)
+
+
+def _solve_chol3(chol, rhs: list[float]) -> tuple[float, float, float]:
+    """delta with L L^T delta = rhs: forward then back substitution."""
+    l00, l10, l11, l20, l21, l22 = chol
+    y0 = rhs[0] / l00
+    y1 = (rhs[1] - l10 * y0) / l11
+    y2 = (rhs[2] - l20 * y0 - l21 * y1) / l22
+    x2 = y2 / l22
+    x1 = (y1 - l21 * x2) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2) / l00
+    return x0, x1, x2
+
+
+def _inverse(h: list[list[float]], damping: float) -> np.ndarray:
+    """(h + damping I)^-1 = L^-T L^-1 from the Cholesky factor, symmetric by construction.
+
+    Falls back to numpy's LU inverse (and then its pseudo-inverse) if h is not numerically
+    positive definite, so the result is always finite for finite h.
+    """
+    chol = _cholesky3(h, damping)
+    if chol is None:
+        mat = np.asarray(h) + damping * np.eye(3)
+        try:
+            cov = np.linalg.inv(mat)
+        except np.linalg.LinAlgError:
+            cov = np.linalg.pinv(mat)
+        cov = 0.5 * (cov + cov.T)
+    else:
+        l00, l10, l11, l20, l21, l22 = chol
+        # M = L^-1 (lower triangular)
+        m00 = 1.0 / l00
+        m11 = 1.0 / l11
+        m22 = 1.0 / l22
+        m10 = -l10 * m00 / l11
+        m21 = -l21 * m11 / l22
+        m20 = -(l20 * m00 + l21 * m10) / l22
+        # cov = M^T M
+        c00 = m00 * m00 + m10 * m10 + m20 * m20
+        c01 = m10 * m11 + m20 * m21
+        c02 = m20 * m22
+        c11 = m11 * m11 + m21 * m21
+        c12 = m21 * m22
+        c22 = m22 * m22
+        cov = np.array(((c00, c01, c02), (c01, c11, c12), (c02, c12, c22)))
+    cov.flags.writeable = False
+    return cov
+
+
+def solve(prior: Prior, neighbours: Sequence[Neighbour], config: RefineConfig) -> RefinedState:
+    """Damped Gauss-Newton on the graph of :func:`build_graph` (neighbours with weight > 0)."""
+    graph, values = build_graph(prior, neighbours, config)
+    ordering = gtsam.Ordering()
+    for key in range(len(neighbours) + 1):
+        ordering.push_back(key)
+    anchors = [nb.position.tolist() for nb in neighbours]
+    damping = config.damping
+    tol_sq = config.step_tolerance_m**2
+    near_sq = config.coincident_tol_m**2
+    keep_best = config.keep_best
+
+    def skip_mask(x: float, y: float, z: float) -> np.ndarray | None:
+        near = [(ax - x) ** 2 + (ay - y) ** 2 + (az - z) ** 2 < near_sq for ax, ay, az in anchors]
+        return np.array(near) if any(near) else None
+
+    px, py, pz = prior.position.tolist()
+    best, best_cost = (px, py, pz), graph.error(values) if keep_best else math.inf
+    last_h: list[list[float]] | None = None
+    converged = False
+    iterations = 0
+    for iterations in range(1, config.max_iterations + 1):  # noqa: B007
+        values.update(X, np.array((px, py, pz)))
+        h, rhs = _normal_equations(graph, values, ordering, skip_mask(px, py, pz))
+        h_list = h.tolist()
+        chol = _cholesky3(h_list, damping)
+        if chol is None:
+            break
+        rhs_list = rhs.tolist()
+        dx, dy, dz = _solve_chol3(chol, rhs_list)
+        qx, qy, qz = px + dx, py + dy, pz + dz
+        if not (math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)):
+            break
+        last_h = h_list
+        px, py, pz = qx, qy, qz
+        if keep_best:
+            values.update(X, np.array((px, py, pz)))
+            cost = graph.error(values)
+            if cost < best_cost:
+                best, best_cost = (px, py, pz), cost
+        if dx * dx + dy * dy + dz * dz < tol_sq:
+            converged = True
+            break
+    final = np.array((px, py, pz) if converged or not keep_best else best)
+    values.update(X, final)
+    cost = graph.error(values)
+    if config.covariance_rule == "damped":
+        if last_h is None:  # not even the first step was finite
+            last_h = _normal_equations(graph, values, ordering, skip_mask(*final))[0].tolist()
+        cov = _inverse(last_h, damping)
+    else:
+        h_final = _normal_equations(graph, values, ordering, skip_mask(*final))[0]
+        cov = _inverse(h_final.tolist(), 0.0)
+    final.flags.writeable = False
+    return RefinedState(final, cov, iterations, converged, tuple(nb.id for nb in neighbours), cost)

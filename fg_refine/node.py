@@ -1,0 +1,142 @@
+"""The stateful per-UAV refiner: Algorithm 2 around trust (Algorithm 3) and refinement
+(Algorithm 1), with neighbour selection. It remembers what must persist between epochs: the last
+refined state and the trust memory.
+
+One epoch, ``UavNode.step(fix, neighbours, now)``:
+
+1. Prior (Algorithm 2). Loss (no fix): p~ = p^(t-1), Sigma~ = gamma_loss Sigma^(t-1).
+   Low confidence (``fix.low_confidence`` or tr(Sigma~) > Sigma_max): Sigma~ <- gamma_boot Sigma~.
+   Otherwise the fix as it is.
+2. Selection: drop messages older than Delta_max, links below the minimum quality, keep the top n
+   by quality (each neighbour's ``weight`` is its link quality q_ij here).
+3. Trust (Algorithm 3) against p_ref = the fix if there is one, else p^(t-1): omega_ij, F_i(t).
+4. Refinement (Algorithm 1) with the prior of step 1 and the weights of step 3.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _validation as v
+from .config import NodeConfig
+from .errors import FgRefineError
+from .links import select_neighbours
+from .refine import check_neighbours, refine_uav
+from .trust import TrustTracker
+from .types import NeighbourId, Prior, RefinedState
+
+__all__ = ["UavNode", "NodeStep", "MODES"]
+
+#: How the prior of an epoch was made: the fix as given, an inflated low-confidence fix, or the
+#: previous refined state standing in for a missing fix.
+MODES = ("fix", "low_confidence", "loss")
+
+
+@dataclass(frozen=True)
+class NodeStep:
+    """The outcome of one :meth:`UavNode.step`.
+
+    state : the refined state of this epoch.
+    weights : omega_ij of each selected neighbour (0 for flagged ones).
+    flagged : F_i(t), the selected neighbours flagged this epoch.
+    prior : the prior that entered Algorithm 1 (after Algorithm 2's inflation).
+    mode : one of MODES.
+    selected : ids of the neighbours kept by selection, best link first.
+    """
+
+    state: RefinedState
+    weights: Mapping[NeighbourId, float]
+    flagged: frozenset[NeighbourId]
+    prior: Prior
+    mode: str
+    selected: tuple[NeighbourId, ...]
+
+
+def _as_state(name: str, value: Prior | RefinedState | None) -> RefinedState | None:
+    if value is None or isinstance(value, RefinedState):
+        return value
+    if isinstance(value, Prior):
+        return RefinedState(value.position, value.covariance)
+    raise FgRefineError(f"{name} must be a Prior, a RefinedState or None, got {value!r}")
+
+
+class UavNode:
+    """One UAV's refiner across epochs.
+
+    Parameters
+    ----------
+    config : :class:`NodeConfig`; None takes the default, ``NodeConfig.paper()`` the published one.
+    initial : the state before the first epoch (stands in for a missing first fix).
+    """
+
+    def __init__(
+        self, config: NodeConfig | None = None, initial: Prior | RefinedState | None = None
+    ) -> None:
+        if config is None:
+            config = NodeConfig()
+        elif not isinstance(config, NodeConfig):
+            raise FgRefineError(f"config must be a NodeConfig or None, got {config!r}")
+        self.config = config
+        self.trust = TrustTracker(config.trust)
+        self._state = _as_state("initial", initial)
+
+    @property
+    def state(self) -> RefinedState | None:
+        """The last refined state (or the initial one before the first step)."""
+        return self._state
+
+    def bootstrap_prior(self, fix: Prior | None) -> tuple[Prior, str]:
+        """Algorithm 2, lines 1-5: the prior for this epoch and the mode that produced it."""
+        cfg = self.config
+        if fix is None:
+            if self._state is None:
+                raise FgRefineError(
+                    "fix is None and the node has no previous state; pass a fix, or give the "
+                    "node an initial state (UavNode(config, initial=Prior(...)))"
+                )
+            prev = self._state
+            return Prior(prev.position, cfg.gamma_loss * prev.covariance), "loss"
+        if not isinstance(fix, Prior):
+            raise FgRefineError(f"fix must be a Prior or None, got {fix!r}")
+        if fix.low_confidence or float(np.trace(fix.covariance)) > cfg.sigma_max_m2:
+            return Prior(fix.position, cfg.gamma_boot * fix.covariance, True), "low_confidence"
+        return fix, "fix"
+
+    def step(self, fix: Prior | None, neighbours: Iterable, now: float | None = None) -> NodeStep:
+        """Refine this epoch (see the module docstring) and remember the result.
+
+        Parameters
+        ----------
+        fix : this epoch's local fix, or None when it is missing.
+        neighbours : the messages heard, each a Neighbour whose ``weight`` is its link quality.
+        now : the current time in seconds, against which message stamps are aged; None skips
+            the age check.
+        """
+        cfg = self.config
+        items = check_neighbours(neighbours)
+        if now is not None:
+            now = v.real("now", now)
+        prior, mode = self.bootstrap_prior(fix)
+        selected = select_neighbours(
+            items, cfg.max_neighbours, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
+        )
+        if not selected:
+            if cfg.no_neighbour_rule == "fix_or_previous":
+                state = (
+                    RefinedState(fix.position, fix.covariance) if fix is not None else self._state
+                )
+            else:
+                state = RefinedState(prior.position, prior.covariance)
+            self._state = state
+            return NodeStep(state, {}, frozenset(), prior, mode, ())
+        reference = fix.position if fix is not None else self._state.position
+        update = self.trust.update(reference, selected)
+        weighted = [nb.with_weight(update.weights[nb.id]) for nb in selected]
+        state = refine_uav(prior, weighted, cfg.refine)
+        self._state = state
+        return NodeStep(
+            state, update.weights, update.flagged, prior, mode, tuple(nb.id for nb in selected)
+        )

@@ -1,0 +1,68 @@
+"""Algorithm 1: refine one UAV's position at one epoch (a pure function)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from .config import RefineConfig
+from .errors import FgRefineError
+from .graph import solve
+from .types import Neighbour, Prior, RefinedState
+
+__all__ = ["refine_uav", "check_neighbours"]
+
+
+def check_neighbours(neighbours: Iterable[Neighbour], name: str = "neighbours") -> list[Neighbour]:
+    """The neighbours as a list, refusing non-Neighbour items and duplicate ids."""
+    if isinstance(neighbours, Neighbour):
+        raise FgRefineError(f"{name} must be a sequence of Neighbour, got a single Neighbour")
+    try:
+        items = list(neighbours)
+    except TypeError:
+        raise FgRefineError(
+            f"{name} must be a sequence of Neighbour, got {neighbours!r}"
+        ) from None
+    seen: set = set()
+    for k, nb in enumerate(items):
+        if not isinstance(nb, Neighbour):
+            raise FgRefineError(f"{name}[{k}] must be a Neighbour, got {nb!r}")
+        if nb.id in seen:
+            raise FgRefineError(f"{name} has duplicate id {nb.id!r}; ids must be unique")
+        seen.add(nb.id)
+    return items
+
+
+def refine_uav(
+    prior: Prior, neighbours: Iterable[Neighbour], config: RefineConfig | None = None
+) -> RefinedState:
+    """Refine one UAV's position from its prior and its neighbours' ranges (Algorithm 1).
+
+    Minimises, by Gauss-Newton from p = p~,
+
+        (p - p~)^T Sigma~^-1 (p - p~) + sum_j omega_j rho((||p - p^_j|| - d^_j) / sigma_d,j)
+
+    on the GTSAM graph of :mod:`fg_refine.graph` (rho the squared residual, or a robust kernel).
+
+    Parameters
+    ----------
+    prior : the local fix (p~, Sigma~), used as given: Algorithm 2's inflation is the node's job.
+    neighbours : the neighbours with their trust-weighted ``weight`` omega; weight 0 adds no factor.
+    config : :class:`RefineConfig`; None takes the default.
+
+    Returns
+    -------
+    RefinedState. With no neighbour of positive weight there is nothing to solve: under the
+    ``marginal`` covariance rule the prior comes back unchanged (iterations 0); under the
+    published ``damped`` rule the one prior-only step still returns (Sigma~^-1 + eps I)^-1, as the
+    published code does.
+    """
+    if not isinstance(prior, Prior):
+        raise FgRefineError(f"prior must be a Prior, got {prior!r}")
+    if config is None:
+        config = RefineConfig()
+    elif not isinstance(config, RefineConfig):
+        raise FgRefineError(f"config must be a RefineConfig or None, got {config!r}")
+    active = [nb for nb in check_neighbours(neighbours) if nb.weight > 0.0]
+    if not active and config.covariance_rule == "marginal":
+        return RefinedState(prior.position, prior.covariance, 0, True, (), 0.0)
+    return solve(prior, active, config)

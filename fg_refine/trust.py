@@ -1,0 +1,106 @@
+"""Algorithm 3: range-consistency trust of each neighbour, smoothed over time.
+
+For neighbour j of UAV i at epoch t, with reference position p_ref (the fix if available, else
+the previous refined position):
+
+    eps_ij  = | ||p_ref - p^_j|| - d^_ij | / sigma_d,ij          normalised range mismatch
+    s_ij    = exp(-eps_ij^2 / (2 lambda^2))                       instantaneous trust
+    sbar_ij = eta sbar_ij(t-1) + (1 - eta) s_ij                    EMA, sbar(-1) = initial
+    j in F_i(t)  iff  sbar_ij < s_min                              flagged
+    omega_ij = q_ij sbar_ij,  and 0 for j in F_i(t)                influence weight
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+from . import _validation as v
+from .config import TrustConfig
+from .errors import FgRefineError
+from .refine import check_neighbours
+from .types import Neighbour, NeighbourId
+
+__all__ = ["TrustTracker", "TrustUpdate"]
+
+
+@dataclass(frozen=True)
+class TrustUpdate:
+    """What one trust update found, keyed by neighbour id (the neighbours of that update).
+
+    ``residuals`` eps (sigmas), ``scores`` s, ``smoothed`` sbar, ``weights`` omega and the
+    ``flagged`` set F_i(t).
+    """
+
+    residuals: Mapping[NeighbourId, float]
+    scores: Mapping[NeighbourId, float]
+    smoothed: Mapping[NeighbourId, float]
+    weights: Mapping[NeighbourId, float]
+    flagged: frozenset[NeighbourId]
+
+
+class TrustTracker:
+    """The trust memory sbar_ij of one UAV i over its neighbours j (Algorithm 3).
+
+    Each neighbour's ``weight`` is read as its link quality q_ij. A neighbour absent from an
+    update keeps its smoothed trust until it is heard again.
+    """
+
+    def __init__(self, config: TrustConfig | None = None) -> None:
+        if config is None:
+            config = TrustConfig()
+        elif not isinstance(config, TrustConfig):
+            raise FgRefineError(f"config must be a TrustConfig or None, got {config!r}")
+        self.config = config
+        self._sbar: dict[NeighbourId, float] = {}
+
+    def smoothed(self, neighbour_id: NeighbourId) -> float:
+        """Current sbar of a neighbour (``initial`` if never checked; 1 with trust disabled)."""
+        if not self.config.enabled:
+            return 1.0
+        return self._sbar.get(neighbour_id, self.config.initial)
+
+    @property
+    def memory(self) -> dict[NeighbourId, float]:
+        """A copy of the smoothed trust of every neighbour checked so far."""
+        return dict(self._sbar)
+
+    def forget(self, neighbour_id: NeighbourId | None = None) -> None:
+        """Drop one neighbour's trust memory, or everyone's when called without an id."""
+        if neighbour_id is None:
+            self._sbar.clear()
+        else:
+            self._sbar.pop(neighbour_id, None)
+
+    def update(self, reference: Iterable[float], neighbours: Iterable[Neighbour]) -> TrustUpdate:
+        """Check every neighbour against ``reference`` (metres), update sbar, return omega and F."""
+        ref = v.position3("reference", reference)
+        items = check_neighbours(neighbours)
+        cfg = self.config
+        two_lam_sq = 2.0 * cfg.lam * cfg.lam
+        residuals: dict[NeighbourId, float] = {}
+        scores: dict[NeighbourId, float] = {}
+        smoothed: dict[NeighbourId, float] = {}
+        weights: dict[NeighbourId, float] = {}
+        flagged: set[NeighbourId] = set()
+        for nb in items:
+            diff = ref - nb.position
+            eps = abs(math.sqrt(float(diff @ diff)) - nb.range) / nb.range_sigma
+            s = math.exp(-eps * eps / two_lam_sq)
+            residuals[nb.id] = eps
+            scores[nb.id] = s
+            if cfg.enabled:
+                sbar = cfg.eta * self._sbar.get(nb.id, cfg.initial) + (1.0 - cfg.eta) * s
+                self._sbar[nb.id] = sbar
+            else:
+                sbar = 1.0
+            smoothed[nb.id] = sbar
+            if cfg.enabled and sbar < cfg.s_min:
+                flagged.add(nb.id)
+                weights[nb.id] = 0.0
+            else:
+                weights[nb.id] = nb.weight * sbar
+        return TrustUpdate(residuals, scores, smoothed, weights, frozenset(flagged))
+
+

@@ -1,0 +1,119 @@
+"""UavNode: Algorithm 2's modes, trust across epochs, selection, and the published rules."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import fg_refine as fr
+
+COV = np.diag([4.0, 4.0, 9.0])
+
+
+def honest(truth_me, j, pos, sigma=0.3, q=0.8, rng=None, stamp=None):
+    d = float(np.linalg.norm(np.asarray(pos) - truth_me))
+    if rng is not None:
+        d += float(rng.normal(0, sigma))
+    return fr.Neighbour(j, pos, abs(d), sigma, q, stamp=stamp)
+
+
+def test_loss_uses_previous_state_inflated_by_gamma_loss():
+    node = fr.UavNode(fr.NodeConfig(gamma_loss=200.0), initial=fr.Prior([1.0, 2.0, 3.0], COV))
+    step = node.step(None, [])
+    assert step.mode == "loss"
+    np.testing.assert_array_equal(step.prior.position, [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(step.prior.covariance, 200.0 * COV)
+    # no neighbours, rule "prior": the bootstrapped prior is the state
+    np.testing.assert_allclose(node.state.covariance, 200.0 * COV)
+
+
+def test_published_no_neighbour_rule_keeps_raw_fix_or_previous():
+    node = fr.UavNode(fr.NodeConfig.paper(), initial=fr.Prior([1.0, 2.0, 3.0], COV))
+    step = node.step(None, [])
+    np.testing.assert_allclose(step.state.covariance, COV)  # previous state, not inflated
+    fix = fr.Prior([4.0, 5.0, 6.0], 2 * COV, low_confidence=True)
+    step = node.step(fix, [])
+    assert step.mode == "low_confidence"
+    np.testing.assert_allclose(step.prior.covariance, 50.0 * 2 * COV)
+    np.testing.assert_allclose(step.state.covariance, 2 * COV)  # the raw fix
+    np.testing.assert_array_equal(step.state.position, [4.0, 5.0, 6.0])
+
+
+def test_low_confidence_by_trace_threshold():
+    node = fr.UavNode(fr.NodeConfig(sigma_max_m2=10.0, gamma_boot=7.0))
+    weak = node.bootstrap_prior(fr.Prior([0.0, 0.0, 0.0], COV))  # trace 17 > 10
+    assert weak[1] == "low_confidence"
+    np.testing.assert_allclose(weak[0].covariance, 7.0 * COV)
+    good = node.bootstrap_prior(fr.Prior([0.0, 0.0, 0.0], 0.5 * COV))  # trace 8.5
+    assert good[1] == "fix" and np.allclose(good[0].covariance, 0.5 * COV)
+
+
+def test_missing_fix_without_history_is_a_clear_error():
+    with pytest.raises(fr.FgRefineError, match="initial"):
+        fr.UavNode().step(None, [])
+
+
+def test_trust_reference_is_previous_state_when_fix_missing():
+    truth = np.array([10.0, 10.0, 10.0])
+    node = fr.UavNode(fr.NodeConfig.paper(), initial=fr.Prior(truth, COV))
+    far_fix = fr.Prior(truth + [30.0, 0, 0], COV)
+    nbs = [honest(truth, 1, truth + [5.0, 0, 0])]
+    # With a fix 30 m off, the honest neighbour looks inconsistent (reference = the fix).
+    with_fix = fr.UavNode(fr.NodeConfig.paper(), initial=fr.Prior(truth, COV)).step(far_fix, nbs)
+    assert with_fix.weights[1] < 0.8 * 0.8
+    # Without a fix, the reference is the previous refined position (the truth here).
+    step = node.step(None, nbs)
+    assert step.weights[1] == pytest.approx(0.8 * (0.8 * 0.8 + 0.2 * 1.0))
+
+
+def test_spoofer_is_flagged_and_excluded_and_trust_beats_no_trust():
+    rng = np.random.default_rng(5)
+    truth = np.array([25.0, 25.0, 25.0])
+    offsets = np.array([[8, 0, 0], [-7, 2, 0], [0, 9, 1], [1, -8, 2], [0, 1, 9], [2, 0, -8.0]])
+    errors = {}
+    for enabled in (True, False):
+        cfg = fr.NodeConfig(trust=fr.TrustConfig(enabled=enabled))
+        node = fr.UavNode(cfg, initial=fr.Prior(truth, COV))
+        rng = np.random.default_rng(5)
+        errs = []
+        for _ in range(15):
+            fix = fr.Prior(truth + rng.normal(0, [2, 2, 3]), COV)
+            nbs = [honest(truth, j, truth + offsets[j], rng=rng) for j in range(1, 6)]
+            # neighbour 0 reports a position 12 m away from where it is, ranges are true
+            spoof_pos = truth + offsets[0] + [0.0, 12.0, 0.0]
+            nbs.append(fr.Neighbour(0, spoof_pos, float(np.linalg.norm(offsets[0])), 0.3, 0.8))
+            step = node.step(fix, nbs)
+            errs.append(np.linalg.norm(step.state.position - truth))
+        errors[enabled] = float(np.mean(errs[-5:]))
+        if enabled:
+            assert 0 in step.flagged and step.weights[0] == 0.0
+            assert 0 not in step.state.used and set(step.state.used) == {1, 2, 3, 4, 5}
+            assert not (step.flagged - {0})
+    assert errors[True] < 0.5 * errors[False]
+
+
+def test_stale_messages_are_dropped_and_budget_applies():
+    truth = np.zeros(3)
+    node = fr.UavNode(fr.NodeConfig(max_neighbours=2, max_age_s=1.5))
+    nbs = [
+        honest(truth, 1, [5.0, 0, 0], q=0.9, stamp=3.0),  # age 2 s: stale
+        honest(truth, 2, [0, 5.0, 0], q=0.5, stamp=4.0),
+        honest(truth, 3, [0, 0, 5.0], q=0.7, stamp=4.5),
+        honest(truth, 4, [3.0, 3.0, 0], q=0.6, stamp=4.5),
+    ]
+    step = node.step(fr.Prior(truth, COV), nbs, now=5.0)
+    assert step.selected == (3, 4)
+    assert set(step.weights) == {3, 4}
+    # the trust memory only covers checked neighbours
+    assert set(node.trust.memory) == {3, 4}
+
+
+def test_state_persists_between_steps():
+    truth = np.array([1.0, 1.0, 1.0])
+    node = fr.UavNode(initial=fr.Prior(truth, COV))
+    nbs = [honest(truth, j, truth + d) for j, d in enumerate(np.eye(3) * 6)]
+    first = node.step(fr.Prior(truth + 1.0, COV), nbs)
+    assert node.state is first.state
+    second = node.step(None, nbs)
+    np.testing.assert_array_equal(second.prior.position, first.state.position)
+    np.testing.assert_allclose(second.prior.covariance, 200.0 * first.state.covariance)

@@ -1,0 +1,244 @@
+"""refine_uav: hand-computed covariances, GTSAM's own Marginals, properties, numerics."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import fg_refine as fr
+from fg_refine.graph import X, build_graph
+from tests.conftest import random_problem
+
+DEFAULT = fr.RefineConfig()
+PAPER = fr.RefineConfig.paper()
+TIGHT = fr.RefineConfig(max_iterations=1000, step_tolerance_m=1e-11)
+seeds = st.integers(min_value=0, max_value=2**32 - 1)
+
+
+def hand_normal_matrix(p, prior, nbs):
+    """H = Sigma~^-1 + sum_j omega_j u_j u_j^T / sigma_j^2 at p, u_j the unit vector j -> p."""
+    h = np.linalg.inv(prior.covariance)
+    for nb in nbs:
+        if nb.weight == 0:
+            continue
+        u = (p - nb.position) / np.linalg.norm(p - nb.position)
+        h += nb.weight / nb.range_sigma**2 * np.outer(u, u)
+    return h
+
+
+def test_marginal_covariance_is_inverse_of_hand_normal_matrix(rng):
+    for _ in range(50):
+        _, prior, nbs = random_problem(rng, n_nb=int(rng.integers(1, 8)))
+        state = fr.refine_uav(prior, nbs, DEFAULT)
+        expected = np.linalg.inv(hand_normal_matrix(state.position, prior, nbs))
+        np.testing.assert_allclose(state.covariance, expected, rtol=1e-10, atol=1e-14)
+
+
+def test_marginal_covariance_equals_gtsam_marginals_with_neighbours_constrained(rng):
+    # A second GTSAM path: neighbours as variables pinned by NonlinearEqualityPoint3, solved by
+    # GaussNewtonOptimizer, read back by gtsam.Marginals.
+    for _ in range(20):
+        _, prior, nbs = random_problem(rng, n_nb=int(rng.integers(1, 7)))
+        active = [nb for nb in nbs if nb.weight > 0]
+        graph, values = build_graph(prior, active, DEFAULT)
+        for k, nb in enumerate(active, start=1):
+            graph.add(gtsam.NonlinearEqualityPoint3(k, nb.position))
+        params = gtsam.GaussNewtonParams()
+        params.setMaxIterations(1000)
+        params.setRelativeErrorTol(1e-15)
+        params.setAbsoluteErrorTol(1e-15)
+        result = gtsam.GaussNewtonOptimizer(graph, values, params).optimize()
+        marginal = gtsam.Marginals(graph, result).marginalCovariance(X)
+        # Gauss-Newton on ranges with residuals converges linearly: iterate both to the end.
+        state = fr.refine_uav(prior, nbs, TIGHT)
+        assert state.converged
+        np.testing.assert_allclose(state.position, result.atPoint3(X), atol=1e-5)
+        np.testing.assert_allclose(state.covariance, marginal, atol=1e-6 * np.abs(marginal).max())
+
+
+def test_single_neighbour_on_axis_hand_values():
+    # Prior at the origin, sigma 2 m isotropic; one neighbour 10 m along +x measured at 8 m with
+    # sigma 1 m. Along x the problem is linear: minimise x^2/4 + (10 - x - 8)^2 -> x = 1.6 m.
+    prior = fr.Prior([0.0, 0.0, 0.0], 4.0 * np.eye(3))
+    nbs = [fr.Neighbour("a", [10.0, 0.0, 0.0], 8.0, 1.0)]
+    state = fr.refine_uav(prior, nbs)
+    np.testing.assert_allclose(state.position, [1.6, 0.0, 0.0], atol=1e-9)
+    # H = diag(1/4 + 1, 1/4, 1/4) -> covariance diag(0.8, 4, 4)
+    np.testing.assert_allclose(state.covariance, np.diag([0.8, 4.0, 4.0]), atol=1e-12)
+    assert state.converged and state.used == ("a",)
+    # cost = 0.5 * (1.6^2 / 4 + 0.4^2) (GTSAM's 0.5 * squared whitened residuals)
+    assert state.cost == pytest.approx(0.5 * (1.6**2 / 4 + 0.4**2), rel=1e-12)
+
+
+def test_weight_scales_range_sigma():
+    # omega = 0.25 doubles sigma: (10 - x - 8)^2 / 4 + x^2 / 4 -> x = 1.0 m
+    prior = fr.Prior([0.0, 0.0, 0.0], 4.0 * np.eye(3))
+    nbs = [fr.Neighbour(1, [10.0, 0.0, 0.0], 8.0, 1.0, weight=0.25)]
+    np.testing.assert_allclose(fr.refine_uav(prior, nbs).position, [1.0, 0, 0], atol=1e-9)
+
+
+def test_no_neighbours_returns_prior_unchanged():
+    prior = fr.Prior([1.0, 2.0, 3.0], np.diag([1.0, 2.0, 3.0]))
+    for nbs in ([], [fr.Neighbour(1, [5.0, 2.0, 3.0], 4.0, 0.5, weight=0.0)]):
+        state = fr.refine_uav(prior, nbs)
+        np.testing.assert_array_equal(state.position, prior.position)
+        np.testing.assert_array_equal(state.covariance, prior.covariance)
+        assert state.iterations == 0 and state.used == ()
+
+
+def test_result_arrays_are_read_only_and_inputs_untouched(rng):
+    _, prior, nbs = random_problem(rng, n_nb=4)
+    pos = np.array(prior.position)
+    state = fr.refine_uav(prior, nbs)
+    with pytest.raises(ValueError):
+        state.position[0] = 0.0
+    np.testing.assert_array_equal(prior.position, pos)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=seeds, paper=st.booleans())
+def test_neighbour_order_does_not_matter(seed, paper):
+    rng = np.random.default_rng(seed)
+    _, prior, nbs = random_problem(rng, n_nb=int(rng.integers(2, 8)))
+    config = PAPER if paper else DEFAULT
+    a = fr.refine_uav(prior, nbs, config)
+    b = fr.refine_uav(prior, [nbs[k] for k in rng.permutation(len(nbs))], config)
+    np.testing.assert_allclose(a.position, b.position, atol=1e-9)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-15)
+    assert set(a.used) == set(b.used)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=seeds)
+def test_exact_ranges_to_spread_neighbours_pull_onto_truth(seed):
+    rng = np.random.default_rng(seed)
+    truth = rng.uniform(0, 50, 3)
+    # six neighbours along +-x, +-y, +-z (randomly rotated), 3-20 m away: well spread
+    rot, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    dirs = np.vstack([np.eye(3), -np.eye(3)]) @ rot.T
+    nb_pos = truth + dirs * rng.uniform(3, 20, (6, 1))
+    nbs = [
+        fr.Neighbour(j, nb_pos[j], float(np.linalg.norm(nb_pos[j] - truth)), 1e-3)
+        for j in range(6)
+    ]
+    prior = fr.Prior(truth + rng.normal(0, 2.0, 3), 25.0 * np.eye(3))
+    state = fr.refine_uav(prior, nbs)
+    assert state.converged
+    assert np.linalg.norm(state.position - truth) < 1e-5
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=seeds)
+def test_extra_neighbour_never_grows_covariance_trace(seed):
+    # Plain least squares on consistent data: prior mean and exact ranges agree at the truth, so
+    # the estimate stays there and each neighbour adds omega u u^T / sigma^2 >= 0 of information.
+    rng = np.random.default_rng(seed)
+    truth, prior, nbs = random_problem(rng, n_nb=int(rng.integers(1, 8)))
+    prior = fr.Prior(truth, prior.covariance)
+    exact = [
+        fr.Neighbour(nb.id, nb.position, float(np.linalg.norm(nb.position - truth)),
+                     nb.range_sigma, nb.weight)
+        for nb in nbs
+    ]
+    traces = [np.trace(fr.refine_uav(prior, exact[:k]).covariance) for k in range(len(exact) + 1)]
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(traces, traces[1:], strict=False))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=seeds, paper=st.booleans())
+def test_translation_translates_the_answer(seed, paper):
+    rng = np.random.default_rng(seed)
+    _, prior, nbs = random_problem(rng, n_nb=int(rng.integers(0, 8)))
+    shift = rng.uniform(-500, 500, 3)
+    moved_prior = fr.Prior(prior.position + shift, prior.covariance)
+    moved = [fr.Neighbour(nb.id, nb.position + shift, nb.range, nb.range_sigma, nb.weight)
+             for nb in nbs]
+    config = PAPER if paper else DEFAULT
+    a = fr.refine_uav(prior, nbs, config)
+    b = fr.refine_uav(moved_prior, moved, config)
+    np.testing.assert_allclose(b.position - shift, a.position, atol=1e-7)
+    np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-6, atol=1e-12)
+
+
+# --- numerics: finite answers on degenerate problems ---------------------------------------
+
+
+def _finite(state):
+    return bool(np.all(np.isfinite(state.position)) and np.all(np.isfinite(state.covariance)))
+
+
+@pytest.mark.parametrize("config", [DEFAULT, PAPER], ids=["default", "paper"])
+def test_neighbour_coincident_with_iterate(config):
+    prior = fr.Prior([5.0, 5.0, 5.0], np.eye(3))
+    nbs = [fr.Neighbour(0, [5.0, 5.0, 5.0], 2.0, 0.5), fr.Neighbour(1, [9.0, 5.0, 5.0], 4.5, 0.5)]
+    state = fr.refine_uav(prior, nbs, config)
+    assert _finite(state)
+
+
+@pytest.mark.parametrize("config", [DEFAULT, PAPER], ids=["default", "paper"])
+@pytest.mark.parametrize("layout", ["collinear", "coplanar"])
+def test_degenerate_geometry_with_weak_prior(config, layout):
+    rng = np.random.default_rng(7)
+    truth = np.array([10.0, 10.0, 10.0])
+    if layout == "collinear":
+        nb_pos = truth + np.outer(rng.uniform(3, 15, 5), [1.0, 0.0, 0.0])
+    else:
+        nb_pos = truth + np.column_stack([rng.uniform(-15, 15, 5), rng.uniform(-15, 15, 5),
+                                          np.zeros(5)])
+    nbs = [fr.Neighbour(j, nb_pos[j], float(np.linalg.norm(nb_pos[j] - truth)), 0.3)
+           for j in range(5)]
+    prior = fr.Prior(truth + [1.0, -2.0, 3.0], 1e8 * np.eye(3))
+    state = fr.refine_uav(prior, nbs, config)
+    assert _finite(state)
+
+
+@pytest.mark.parametrize("config", [DEFAULT, PAPER], ids=["default", "paper"])
+@pytest.mark.parametrize("prior_sigma", [1e-6, 1e4])
+def test_prior_far_stronger_or_weaker_than_ranges(config, prior_sigma, rng):
+    truth, prior, nbs = random_problem(rng, n_nb=6)
+    prior = fr.Prior(prior.position, prior_sigma**2 * np.eye(3))
+    state = fr.refine_uav(prior, nbs, config)
+    assert _finite(state)
+    if prior_sigma < 1e-3:  # a millimetre-free prior wins
+        np.testing.assert_allclose(state.position, prior.position, atol=1e-6)
+
+
+def test_unconverged_solve_returns_best_iterate():
+    # Inconsistent ranges (both neighbours 1 m away, both read 10 m) with an almost flat prior:
+    # the first Gauss-Newton step jumps far. With two iterations the solve cannot converge; it
+    # returns its lowest-cost iterate, never worse than the prior mean.
+    prior = fr.Prior([0.0, 1e-3, 0.0], 1e6 * np.eye(3))
+    nbs = [
+        fr.Neighbour(0, [1.0, 0.0, 0.0], 10.0, 0.1),
+        fr.Neighbour(1, [-1.0, 0.0, 0.0], 10.0, 0.1),
+    ]
+    config = fr.RefineConfig(max_iterations=2)
+    state = fr.refine_uav(prior, nbs, config)
+    graph, values = build_graph(prior, nbs, config)
+    start_cost = graph.error(values)
+    assert not state.converged
+    assert _finite(state)
+    assert state.cost <= start_cost
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy", "tukey"])
+def test_robust_kernels_limit_an_outlier(kernel):
+    rng = np.random.default_rng(11)
+    truth = np.array([25.0, 25.0, 25.0])
+    dirs = rng.normal(size=(7, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    nb_pos = truth + dirs * rng.uniform(5, 15, (7, 1))
+    ranges = np.linalg.norm(nb_pos - truth, axis=1) + rng.normal(0, 0.05, 7)
+    ranges[0] += 15.0  # one gross outlier
+    nbs = [fr.Neighbour(j, nb_pos[j], ranges[j], 0.5) for j in range(7)]
+    # Tukey's weight is 0 beyond 4.685 sigma: the start must be within ~2 m for it to work.
+    prior = fr.Prior(truth + [1.0, -0.5, 0.5], 9.0 * np.eye(3))
+    plain = fr.refine_uav(prior, nbs)
+    robust = fr.refine_uav(prior, nbs, fr.RefineConfig(kernel=kernel))
+    err_plain = np.linalg.norm(plain.position - truth)
+    err_robust = np.linalg.norm(robust.position - truth)
+    assert err_plain > 0.5
+    assert err_robust < 0.25 * err_plain

@@ -1,0 +1,124 @@
+"""Algorithm 3 (trust) and eq. 3 (link quality) by hand; neighbour selection."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import fg_refine as fr
+
+
+def nb(id_, pos, rng_m, sigma=0.5, weight=1.0, stamp=None):
+    return fr.Neighbour(id_, pos, rng_m, sigma, weight, stamp=stamp)
+
+
+def test_trust_single_update_by_hand():
+    tracker = fr.TrustTracker(fr.TrustConfig.paper())
+    # ||(0,0,0) - (3,4,0)|| = 5; range 5.5, sigma 0.5 -> eps = 1, s = exp(-1 / 8)
+    out = tracker.update([0.0, 0.0, 0.0], [nb(7, [3.0, 4.0, 0.0], 5.5, weight=0.5)])
+    s = math.exp(-1.0 / 8.0)
+    assert out.residuals[7] == pytest.approx(1.0, rel=1e-12)
+    assert out.scores[7] == pytest.approx(s, rel=1e-12)
+    sbar = 0.8 * 0.8 + 0.2 * s
+    assert out.smoothed[7] == pytest.approx(sbar, rel=1e-12)
+    assert out.weights[7] == pytest.approx(0.5 * sbar, rel=1e-12)
+    assert out.flagged == frozenset()
+    assert tracker.smoothed(7) == pytest.approx(sbar)
+    assert tracker.smoothed("never-seen") == 0.8
+
+
+def test_liar_is_flagged_after_seven_epochs_and_recovers():
+    # eps = 10 -> s = exp(-12.5) ~ 3.7e-6: sbar ~ 0.8^(k+1), below 0.2 first at k = 7.
+    tracker = fr.TrustTracker(fr.TrustConfig.paper())
+    liar = nb("x", [10.0, 0.0, 0.0], 15.0)
+    s = math.exp(-12.5)
+    expected = 0.8
+    for k in range(1, 8):
+        out = tracker.update([0.0, 0.0, 0.0], [liar])
+        expected = 0.8 * expected + 0.2 * s
+        assert out.smoothed["x"] == pytest.approx(expected, rel=1e-12)
+        assert ("x" in out.flagged) == (k == 7)
+        assert out.weights["x"] == (0.0 if k == 7 else pytest.approx(expected))
+    # It becomes honest: eps = 0, s = 1 -> sbar = 0.8 * 0.1678 + 0.2 = 0.334 > s_min: unflagged
+    out = tracker.update([0.0, 0.0, 0.0], [nb("x", [10.0, 0.0, 0.0], 10.0)])
+    assert out.smoothed["x"] == pytest.approx(0.8 * expected + 0.2, rel=1e-12)
+    assert out.flagged == frozenset()
+
+
+def test_trust_memory_persists_for_absent_neighbours_and_can_be_forgotten():
+    tracker = fr.TrustTracker()
+    tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 20.0)])
+    low = tracker.smoothed(1)
+    tracker.update([0.0, 0.0, 0.0], [nb(2, [0.0, 10.0, 0.0], 10.0)])
+    assert tracker.smoothed(1) == low
+    assert set(tracker.memory) == {1, 2}
+    tracker.forget(1)
+    assert tracker.smoothed(1) == 0.8 and set(tracker.memory) == {2}
+
+
+def test_no_trust_arm_weights_are_link_quality():
+    tracker = fr.TrustTracker(fr.TrustConfig(enabled=False))
+    for _ in range(20):
+        out = tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 30.0, weight=0.3)])
+    assert out.weights[1] == 0.3 and out.flagged == frozenset() and out.smoothed[1] == 1.0
+    assert out.residuals[1] == pytest.approx(40.0)
+
+
+@given(eps=st.floats(0, 50), lam=st.floats(0.1, 10))
+def test_score_is_gaussian_of_normalised_residual(eps, lam):
+    tracker = fr.TrustTracker(fr.TrustConfig(lam=lam, eta=0.0))
+    out = tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 10.0 + 0.5 * eps)])
+    assert out.scores[1] == pytest.approx(math.exp(-(eps**2) / (2 * lam**2)), rel=1e-9, abs=1e-300)
+    assert out.smoothed[1] == out.scores[1]  # eta = 0: no memory
+
+
+def test_rssi_quality_and_link_quality_by_hand():
+    assert fr.rssi_quality(-70.0) == pytest.approx(0.5)  # halfway between -95 and -45 dBm
+    assert fr.rssi_quality(-120.0) == 0.0 and fr.rssi_quality(-30.0) == 1.0
+    assert fr.rssi_quality(-60.0, floor_dbm=-80.0, ceiling_dbm=-40.0) == pytest.approx(0.5)
+    assert fr.link_quality(0.5, 0.8, 0.5) == pytest.approx(math.sqrt(0.4))
+    assert fr.link_quality(0.25, 0.9, 1.0) == pytest.approx(0.25)
+    assert fr.link_quality(0.25, 0.9, 0.0) == pytest.approx(0.9)
+    assert fr.link_quality(0.0, 0.9, 0.0) == pytest.approx(0.9)  # 0^0 = 1
+    assert fr.distance_quality(5.0, 20.0) == pytest.approx(0.75)
+    assert fr.distance_quality(25.0, 20.0) == 0.0
+
+
+def test_prr_window():
+    prr = fr.PrrWindow(window=3)
+    assert prr.prr == 1.0  # nothing expected yet: the initial value
+    for expected, received in [(2, 2), (2, 1), (2, 0), (2, 2)]:
+        prr.record(expected, received)
+    assert prr.prr == pytest.approx(3 / 6)  # the last three epochs
+    with pytest.raises(fr.FgRefineError, match="received"):
+        prr.record(1, 2)
+
+
+def test_selection_budget_quality_floor_and_age():
+    nbs = [
+        nb("a", [1.0, 0, 0], 1.0, weight=0.9, stamp=9.0),
+        nb("b", [2.0, 0, 0], 2.0, weight=0.2, stamp=9.0),
+        nb("c", [3.0, 0, 0], 3.0, weight=0.7, stamp=5.0),  # stale at now = 10
+        nb("d", [4.0, 0, 0], 4.0, weight=0.5, stamp=9.5),
+        nb("e", [5.0, 0, 0], 5.0, weight=0.6),  # no stamp: never stale
+    ]
+    chosen = fr.select_neighbours(nbs, max_neighbours=2, min_quality=0.3, now=10.0, max_age_s=1.5)
+    assert [n.id for n in chosen] == ["a", "e"]
+    chosen = fr.select_neighbours(nbs, max_neighbours=10, min_quality=0.3, now=10.0, max_age_s=1.5)
+    assert [n.id for n in chosen] == ["a", "e", "d"]
+    chosen = fr.select_neighbours(nbs, max_neighbours=10)  # no clock: nothing is stale
+    assert [n.id for n in chosen] == ["a", "c", "e", "d", "b"]
+
+
+@given(st.permutations(list(range(8))))
+def test_selection_ignores_input_order(order):
+    rng = np.random.default_rng(3)
+    q = np.round(rng.uniform(0, 1, 8), 1)  # rounded: ties happen
+    nbs = [nb(k, [float(k), 0, 0], 1.0, weight=float(q[k])) for k in range(8)]
+    a = fr.select_neighbours(nbs, 4, 0.1)
+    b = fr.select_neighbours([nbs[k] for k in order], 4, 0.1)
+    assert [n.id for n in a] == [n.id for n in b]
