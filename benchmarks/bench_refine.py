@@ -1,0 +1,120 @@
+"""Per-call time of ``refine_uav`` (GTSAM path, paper preset) against the published per-UAV loop.
+
+    python -m benchmarks.bench_refine [--calls 3000] [--repeats 7] [--neighbours 6] [--seed 0]
+
+Both solve the same random problems with 6 neighbours (the published budget) in the same process;
+the figure that matters is the ratio of the two medians. The baseline is the published refinement
+step written the way the authors' simulation does it: numpy, a Python loop over neighbours inside
+at most 6 Gauss-Newton iterations (paper-scenario.md, steps 5-6).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+import fg_refine as fr
+
+
+def published_loop(p_prior, cov, nb_pos, ranges, sigmas, weights):
+    """The published per-UAV refinement step (baseline, not used by the library)."""
+    info_prior = np.linalg.inv(cov + 1e-6 * np.eye(3))
+    p = p_prior.copy()
+    h = info_prior
+    for _ in range(6):
+        h = info_prior.copy()
+        g = info_prior @ (p - p_prior)
+        for j in range(len(ranges)):
+            if weights[j] <= 0:
+                continue
+            diff = p - nb_pos[j]
+            dist = np.linalg.norm(diff)
+            if dist < 1e-8:
+                continue
+            jac = diff / dist
+            r = dist - ranges[j]
+            wj = weights[j] / sigmas[j] ** 2
+            h += wj * np.outer(jac, jac)
+            g += wj * jac * r
+        delta = -np.linalg.solve(h + 1e-3 * np.eye(3), g)
+        p = p + delta
+        if np.linalg.norm(delta) < 1e-4:
+            break
+    return p, np.linalg.inv(h + 1e-3 * np.eye(3))
+
+
+def make_problems(count: int, n_nb: int, seed: int):
+    """Problems like the published simulation's: 50 m cube, ranges within 20 m."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        truth = rng.uniform(10, 40, 3)
+        s = rng.uniform(0.8, 4.0)
+        cov = np.diag([s**2, s**2, (1.5 * s) ** 2])
+        p_prior = truth + rng.normal(0, 1, 3) * np.sqrt(np.diag(cov))
+        direction = rng.normal(size=(n_nb, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        nb_pos = truth + direction * rng.uniform(2, 20, (n_nb, 1)) + rng.normal(0, 1.5, (n_nb, 3))
+        d_true = np.linalg.norm(nb_pos - truth, axis=1)
+        sig = 0.5 + 0.02 * d_true
+        ranges = np.abs(d_true + rng.normal(0, sig))
+        w = rng.uniform(0.1, 0.8, n_nb)
+        prior = fr.Prior(p_prior, cov)
+        nbs = [fr.Neighbour(j, nb_pos[j], ranges[j], sig[j], w[j]) for j in range(n_nb)]
+        out.append(((p_prior, cov, nb_pos, ranges, sig, w), (prior, nbs)))
+    return out
+
+
+def time_per_call(fn, args_list) -> float:
+    start = time.perf_counter()
+    for args in args_list:
+        fn(*args)
+    return (time.perf_counter() - start) / len(args_list)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--calls", type=int, default=3000)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--neighbours", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    problems = make_problems(args.calls, args.neighbours, args.seed)
+    raw = [p[0] for p in problems]
+    paper = fr.RefineConfig.paper()
+    typed = [(prior, nbs, paper) for _, (prior, nbs) in problems]
+    default = [(prior, nbs) for _, (prior, nbs) in problems]
+    # warm up both paths
+    time_per_call(published_loop, raw[:200])
+    time_per_call(fr.refine_uav, typed[:200])
+    base, gtsam_paper, gtsam_default = [], [], []
+    for _ in range(args.repeats):
+        base.append(time_per_call(published_loop, raw))
+        gtsam_paper.append(time_per_call(fr.refine_uav, typed))
+        gtsam_default.append(time_per_call(fr.refine_uav, default))
+    ratios = [g / b for g, b in zip(gtsam_paper, base, strict=True)]
+
+    def fmt(xs):
+        us = sorted(x * 1e6 for x in xs)
+        return f"min {us[0]:7.1f}  median {statistics.median(us):7.1f}  max {us[-1]:7.1f} us/call"
+
+    print(f"command: python -m benchmarks.bench_refine {' '.join(argv or sys.argv[1:])}".rstrip())
+    print(f"machine: {platform.machine()} {platform.processor() or ''} python "
+          f"{platform.python_version()}, {args.calls} problems x {args.repeats} repeats, "
+          f"{args.neighbours} neighbours")
+    print(f"published loop (numpy)      : {fmt(base)}")
+    print(f"refine_uav, paper preset    : {fmt(gtsam_paper)}")
+    print(f"refine_uav, default preset  : {fmt(gtsam_default)}")
+    r = sorted(ratios)
+    print(f"ratio paper/published       : min {r[0]:.3f}  median {statistics.median(r):.3f}  "
+          f"max {r[-1]:.3f}  (target <= 0.5)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
