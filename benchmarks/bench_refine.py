@@ -112,7 +112,8 @@ def main(argv=None) -> int:
     print(f"refine_uav, default preset  : {fmt(gtsam_default)}")
     r = sorted(ratios)
     print(f"ratio paper/published       : min {r[0]:.3f}  median {statistics.median(r):.3f}  "
-          f"max {r[-1]:.3f}  (target <= 0.5)")
+          f"max {r[-1]:.3f} over repeats; ratio of medians "
+          f"{statistics.median(gtsam_paper) / statistics.median(base):.3f}  (target <= 0.5)")
     return 0
 
 
