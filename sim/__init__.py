@@ -1,0 +1,41 @@
+"""sim: the simulated swarm world that feeds fg_refine (truth motion, local fixes, links and
+ranging, adversaries, message exchange) and the run loop that yields tidy tables."""
+
+from .adversary import ATTACK_MODELS, Spoofing, make_attack
+from .run import COLUMNS, node_config, run
+from .scenario import (
+    ATTACKS,
+    PRESETS,
+    Adversary,
+    Fixes,
+    Links,
+    Motion,
+    Ranging,
+    Refine,
+    Scenario,
+    ScenarioError,
+    World,
+)
+from .world import STREAMS, streams
+
+__all__ = [
+    "ATTACKS",
+    "ATTACK_MODELS",
+    "Spoofing",
+    "make_attack",
+    "COLUMNS",
+    "PRESETS",
+    "STREAMS",
+    "Adversary",
+    "Fixes",
+    "Links",
+    "Motion",
+    "Ranging",
+    "Refine",
+    "Scenario",
+    "ScenarioError",
+    "World",
+    "node_config",
+    "run",
+    "streams",
+]

@@ -1,0 +1,317 @@
+"""A scenario: the typed, validated configuration of one simulated world and its estimator.
+
+Sections (one dataclass each, and one TOML table each): ``world``, ``motion``, ``fixes``,
+``links``, ``ranging``, ``adversary``, ``refine``. Every field defaults to the published setup
+(paper-scenario.md), so ``Scenario()`` == ``Scenario.paper()`` and a TOML file only lists what it
+changes. Units are in the field names (``_m`` metres, ``_s`` seconds, ``_mps`` m/s, ``_db`` dB).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from fg_refine import FgRefineError
+
+__all__ = [
+    "ScenarioError",
+    "World",
+    "Motion",
+    "Fixes",
+    "Links",
+    "Ranging",
+    "Adversary",
+    "Refine",
+    "Scenario",
+    "ATTACKS",
+    "PRESETS",
+]
+
+#: Adversary models the simulator knows (more come with later work).
+ATTACKS = ("spoofing",)
+#: Refinement presets: the published method and this toolkit's default.
+PRESETS = ("paper", "default")
+
+
+class ScenarioError(FgRefineError):
+    """A scenario value or file is invalid; the message names the key."""
+
+
+def _check(cond: bool, key: str, value: Any, need: str) -> None:
+    if not cond:
+        raise ScenarioError(f"{key} must be {need}, got {value!r}")
+
+
+def _num(key: str, value: Any, low: float | None = None, high: float | None = None,
+         low_open: bool = False, integer: bool = False, allow_inf: bool = False) -> None:
+    kind = int if integer else (int, float)
+    _check(isinstance(value, kind) and not isinstance(value, bool), key, value,
+           "an integer" if integer else "a number")
+    _check(not (isinstance(value, float) and math.isnan(value)), key, value, "a number")
+    _check(allow_inf or not (isinstance(value, float) and math.isinf(value)), key, value, "finite")
+    if low is not None:
+        _check(value > low if low_open else value >= low, key, value,
+               f"{'>' if low_open else '>='} {low}")
+    if high is not None:
+        _check(value <= high, key, value, f"<= {high}")
+
+
+@dataclass(frozen=True)
+class World:
+    """n_uavs UAVs in the cube [0, box_m]^3 for ``epochs`` epochs of ``dt_s`` seconds."""
+
+    n_uavs: int = 10
+    box_m: float = 50.0
+    epochs: int = 30
+    dt_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _num("world.n_uavs", self.n_uavs, low=1, integer=True)
+        _num("world.box_m", self.box_m, low=0.0, low_open=True)
+        _num("world.epochs", self.epochs, low=1, integer=True)
+        _num("world.dt_s", self.dt_s, low=0.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class Motion:
+    """Bounded random walk: v0 ~ N(0, init_speed_sigma^2) clipped to +-init_speed_clip; each
+    epoch v += N(0, accel_sigma^2), v clipped to +-speed_clip, p += v dt, reflect at the walls."""
+
+    init_speed_sigma_mps: float = 1.0
+    init_speed_clip_mps: float = 2.0
+    accel_sigma_mps: float = 0.2
+    speed_clip_mps: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name in ("init_speed_sigma_mps", "init_speed_clip_mps", "accel_sigma_mps",
+                     "speed_clip_mps"):
+            _num(f"motion.{name}", getattr(self, name), low=0.0)
+
+
+@dataclass(frozen=True)
+class Fixes:
+    """Local fixes: truth + N(0, diag(s^2, s^2, (vertical_factor s)^2)), s ~ U(scale_min,
+    scale_max) per UAV and run, reported with exactly that covariance.
+
+    Cold start (epochs < cold_epochs): s is multiplied by cold_factor (noise and covariance), and
+    the fix is marked low-confidence when ``cold_low_confidence`` (Algorithm 2 then inflates it by
+    gamma_boot). From cold_epochs on, each fix is missing with ``loss_probability``. A cohort of
+    ``cohort_size`` UAVs (chosen per run) has no fix at all before ``cohort_epochs``. The state
+    before epoch 0 is truth + N(0, s^2) per axis with covariance diag(s^2, s^2, (1.5 s)^2).
+    """
+
+    scale_min_m: float = 0.8
+    scale_max_m: float = 4.0
+    vertical_factor: float = 1.5
+    cold_epochs: int = 10
+    cold_factor: float = 4.0
+    cold_low_confidence: bool = True
+    loss_probability: float = 0.05
+    cohort_size: int = 0
+    cohort_epochs: int = 10
+
+    def __post_init__(self) -> None:
+        _num("fixes.scale_min_m", self.scale_min_m, low=0.0, low_open=True)
+        _num("fixes.scale_max_m", self.scale_max_m, low=self.scale_min_m)
+        _num("fixes.vertical_factor", self.vertical_factor, low=0.0, low_open=True)
+        _num("fixes.cold_epochs", self.cold_epochs, low=0, integer=True)
+        _num("fixes.cold_factor", self.cold_factor, low=0.0, low_open=True)
+        _check(isinstance(self.cold_low_confidence, bool), "fixes.cold_low_confidence",
+               self.cold_low_confidence, "true or false")
+        _num("fixes.loss_probability", self.loss_probability, low=0.0, high=1.0)
+        _num("fixes.cohort_size", self.cohort_size, low=0, integer=True)
+        _num("fixes.cohort_epochs", self.cohort_epochs, low=0, integer=True)
+
+
+@dataclass(frozen=True)
+class Links:
+    """Neighbour discovery and link quality.
+
+    Every other UAV within ``radius_m`` (true distance) is heard. ``model = "linear"`` (published):
+    q = max(0, 1 - d / radius_m), every message arrives. ``model = "rssi"``: a log-distance RSSI,
+    rssi = rssi_1m_dbm - 10 path_loss_exponent log10(d / 1 m) + N(0, shadowing_db^2); a message
+    arrives when rssi >= sensitivity_dbm; q = q_rssi^alpha PRR^(1 - alpha) (eq. 3) with q_rssi
+    the linear map between rssi_floor_dbm and rssi_ceiling_dbm and PRR counted over the last
+    prr_window epochs. The node keeps the best ``max_neighbours`` with q >= min_quality and drops
+    messages older than max_age_s.
+    """
+
+    radius_m: float = 20.0
+    model: str = "linear"
+    max_neighbours: int = 6
+    min_quality: float = 0.0
+    max_age_s: float = 1.5
+    rssi_1m_dbm: float = -40.0
+    path_loss_exponent: float = 2.2
+    shadowing_db: float = 3.0
+    sensitivity_dbm: float = -88.0
+    rssi_floor_dbm: float = -95.0
+    rssi_ceiling_dbm: float = -45.0
+    alpha: float = 0.5
+    prr_window: int = 10
+
+    def __post_init__(self) -> None:
+        _num("links.radius_m", self.radius_m, low=0.0, low_open=True)
+        _check(self.model in ("linear", "rssi"), "links.model", self.model, '"linear" or "rssi"')
+        _num("links.max_neighbours", self.max_neighbours, low=1, integer=True)
+        _num("links.min_quality", self.min_quality, low=0.0, high=1.0)
+        _num("links.max_age_s", self.max_age_s, low=0.0, low_open=True, allow_inf=True)
+        _num("links.rssi_1m_dbm", self.rssi_1m_dbm)
+        _num("links.path_loss_exponent", self.path_loss_exponent, low=0.0, low_open=True)
+        _num("links.shadowing_db", self.shadowing_db, low=0.0)
+        _num("links.sensitivity_dbm", self.sensitivity_dbm)
+        _num("links.rssi_floor_dbm", self.rssi_floor_dbm)
+        _num("links.rssi_ceiling_dbm", self.rssi_ceiling_dbm)
+        _check(self.rssi_ceiling_dbm > self.rssi_floor_dbm, "links.rssi_ceiling_dbm",
+               self.rssi_ceiling_dbm, f"> links.rssi_floor_dbm ({self.rssi_floor_dbm})")
+        _num("links.alpha", self.alpha, low=0.0, high=1.0)
+        _num("links.prr_window", self.prr_window, low=1, integer=True)
+
+
+@dataclass(frozen=True)
+class Ranging:
+    """Measured range d + N(0, sigma_d^2), sigma_d = sigma0_m + slope * d, drawn separately for
+    i->j and j->i; a negative draw is clipped to 0 m."""
+
+    sigma0_m: float = 0.5
+    slope: float = 0.02
+
+    def __post_init__(self) -> None:
+        _num("ranging.sigma0_m", self.sigma0_m, low=0.0, low_open=True)
+        _num("ranging.slope", self.slope, low=0.0)
+
+
+@dataclass(frozen=True)
+class Adversary:
+    """round(fraction * n_uavs) malicious UAVs, chosen uniformly per run. ``spoofing``
+    (published): each epoch each broadcasts truth + U(-spoof_box_m, spoof_box_m) per axis (a
+    fresh draw) and no covariance."""
+
+    fraction: float = 0.2
+    attack: str = "spoofing"
+    spoof_box_m: float = 20.0
+
+    def __post_init__(self) -> None:
+        _num("adversary.fraction", self.fraction, low=0.0, high=1.0)
+        _check(self.attack in ATTACKS, "adversary.attack", self.attack,
+               "one of " + ", ".join(ATTACKS))
+        _num("adversary.spoof_box_m", self.spoof_box_m, low=0.0)
+
+
+@dataclass(frozen=True)
+class Refine:
+    """The estimator every UAV runs: ``preset`` (``paper`` or ``default``) and whether trust
+    (Algorithm 3) is on; ``trust = false`` is the "no trust" arm (omega = q)."""
+
+    preset: str = "paper"
+    trust: bool = True
+
+    def __post_init__(self) -> None:
+        _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
+        _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
+
+
+_SECTIONS = {"world": World, "motion": Motion, "fixes": Fixes, "links": Links,
+             "ranging": Ranging, "adversary": Adversary, "refine": Refine}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulated world and estimator; defaults are the published setup."""
+
+    world: World = field(default_factory=World)
+    motion: Motion = field(default_factory=Motion)
+    fixes: Fixes = field(default_factory=Fixes)
+    links: Links = field(default_factory=Links)
+    ranging: Ranging = field(default_factory=Ranging)
+    adversary: Adversary = field(default_factory=Adversary)
+    refine: Refine = field(default_factory=Refine)
+
+    @classmethod
+    def paper(cls) -> Scenario:
+        """The published setup (experiment 1's world: 10 UAVs, 20 % spoofers, paper preset)."""
+        return cls()
+
+    def with_(self, **changes: dict[str, Any]) -> Scenario:
+        """A copy with some keys of some sections changed: ``s.with_(world={"n_uavs": 50})``."""
+        return Scenario.from_dict({**self.to_dict(), **{
+            name: {**asdict(getattr(self, name)), **values} for name, values in changes.items()
+        }}, source="with_()")
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return {name: asdict(getattr(self, name)) for name in _SECTIONS}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "scenario") -> Scenario:
+        """Build from {section: {key: value}}; unknown sections or keys are errors naming them."""
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{source}: expected tables of keys, got {data!r}")
+        sections = {}
+        for name, table in data.items():
+            if name not in _SECTIONS:
+                raise ScenarioError(
+                    f"{source}: unknown section [{name}]; sections are {', '.join(_SECTIONS)}"
+                )
+            if not isinstance(table, dict):
+                raise ScenarioError(f"{source}: [{name}] must be a table, got {table!r}")
+            klass = _SECTIONS[name]
+            hints = get_type_hints(klass)
+            known = {f.name for f in fields(klass)}
+            for key, value in table.items():
+                if key not in known:
+                    raise ScenarioError(f"{source}: unknown key {name}.{key}; "
+                                        f"[{name}] has {', '.join(sorted(known))}")
+                # TOML integers are fine where a float is expected
+                if hints[key] is float and isinstance(value, int) and not isinstance(value, bool):
+                    table = {**table, key: float(value)}
+            try:
+                sections[name] = klass(**table)
+            except ScenarioError as exc:
+                raise ScenarioError(f"{source}: {exc}") from None
+        return cls(**sections)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Scenario:
+        """Read a TOML file; keys left out take the published values."""
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ScenarioError(f"cannot read scenario file {path}: {exc.strerror}") from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+        return cls.from_dict(data, source=str(path))
+
+    def dumps(self) -> str:
+        """This scenario as TOML text (every key, so the file documents the whole setup)."""
+        lines: list[str] = []
+        for name in _SECTIONS:
+            lines.append(f"[{name}]")
+            for key, value in asdict(getattr(self, name)).items():
+                lines.append(f"{key} = {_toml_value(value)}")
+            lines.append("")
+        return "\n".join(lines)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.dumps(), encoding="utf-8")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise TypeError(f"cannot write {value!r} to TOML")
+
+

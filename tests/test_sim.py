@@ -1,0 +1,141 @@
+"""Run-level invariants of the simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import fg_refine as fr
+import sim
+
+SEED = 12345
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    messages: list = []
+    rows = sim.run(sim.Scenario.paper(), SEED, messages=messages)
+    return rows, pd.DataFrame(messages)
+
+
+def test_one_row_per_epoch_and_uav_with_the_columns(paper_run):
+    rows, _ = paper_run
+    assert list(rows.columns) == list(sim.COLUMNS)
+    assert len(rows) == 30 * 10
+    assert (rows.groupby("epoch")["uav"].apply(list) == [list(range(10))] * 30).all()
+
+
+def test_truth_stays_in_the_box(paper_run):
+    rows, _ = paper_run
+    truth = rows[["truth_x", "truth_y", "truth_z"]].to_numpy()
+    assert truth.min() >= 0.0 and truth.max() <= 50.0
+
+
+def test_reflect_mirrors_and_flips():
+    p = np.array([[-1.0, 51.0, 25.0]])
+    v = np.array([[-2.0, 3.0, 1.0]])
+    sim.world.reflect(p, v, 50.0)
+    np.testing.assert_allclose(p, [[1.0, 49.0, 25.0]])
+    np.testing.assert_allclose(v, [[2.0, -3.0, 1.0]])
+
+
+def test_fixes_missing_exactly_when_scheduled():
+    s = sim.Scenario.paper().with_(fixes={"loss_probability": 0.3, "cohort_size": 3})
+    rows = sim.run(s, SEED)
+    # cold window: nobody loses a fix except the cohort
+    cold = rows[rows["epoch"] < 10]
+    assert (cold["fix_available"] == ~cold["cohort"]).all()
+    # the cohort has fixes again from epoch 10; losses happen only from epoch 10
+    late = rows[rows["epoch"] >= 10]
+    assert 0.2 < 1 - late["fix_available"].mean() < 0.4
+    assert rows["cohort"].groupby(rows["uav"]).first().sum() == 3
+    # no fix means no local coordinates, and the baseline holds the last fix
+    missing = rows[~rows["fix_available"]]
+    assert missing["local_x"].isna().all() and missing["baseline_x"].notna().all()
+    s0 = sim.Scenario.paper().with_(fixes={"loss_probability": 0.0})
+    assert sim.run(s0, SEED)["fix_available"].all()
+
+
+def test_baseline_holds_latest_fix():
+    s = sim.Scenario.paper().with_(fixes={"cohort_size": 2, "loss_probability": 0.2})
+    rows = sim.run(s, 7)
+    for _, g in rows.groupby("uav"):
+        g = g.sort_values("epoch")
+        held = g["local_x"].ffill()
+        has = held.notna()
+        np.testing.assert_array_equal(g["baseline_x"][has], held[has])
+
+
+def test_malicious_broadcasts_differ_from_truth(paper_run):
+    rows, msgs = paper_run
+    bad = msgs[msgs["malicious"]]
+    good = msgs[~msgs["malicious"]]
+    assert len(bad) > 0 and len(good) > 0
+    off = bad[["reported_x", "reported_y", "reported_z"]].to_numpy() - \
+        bad[["truth_x", "truth_y", "truth_z"]].to_numpy()
+    assert np.all(np.abs(off) <= 20.0) and np.all(np.linalg.norm(off, axis=1) > 0.5)
+    assert rows.loc[rows["epoch"] == 0, "honest"].sum() == 8  # round(0.2 * 10) malicious
+    malicious_ids = set(rows.loc[~rows["honest"], "uav"])
+    assert set(bad["neighbour"]) <= malicious_ids
+
+
+def test_ranges_follow_the_model(paper_run):
+    _, msgs = paper_run
+    assert (msgs["true_range_m"] <= 20.0).all()
+    np.testing.assert_allclose(msgs["range_sigma_m"], 0.5 + 0.02 * msgs["true_range_m"])
+    z = (msgs["range_m"] - msgs["true_range_m"]) / msgs["range_sigma_m"]
+    assert abs(z.mean()) < 0.2 and 0.8 < z.std() < 1.2
+    np.testing.assert_allclose(msgs["quality"], 1 - msgs["true_range_m"] / 20.0)
+
+
+def test_same_seed_same_table_and_other_seed_another(paper_run):
+    rows, _ = paper_run
+    pd.testing.assert_frame_equal(rows, sim.run(sim.Scenario.paper(), SEED))
+    other = sim.run(sim.Scenario.paper(), SEED + 1)
+    assert not np.allclose(other["truth_x"], rows["truth_x"])
+
+
+@pytest.mark.parametrize("change", [{"refine": {"trust": False}},
+                                    {"refine": {"preset": "default"}}])
+def test_paired_arms_share_truth_fixes_and_ranges(paper_run, change):
+    rows, msgs = paper_run
+    other_msgs: list = []
+    other = sim.run(sim.Scenario.paper().with_(**change), SEED, messages=other_msgs)
+    other_msgs = pd.DataFrame(other_msgs)
+    shared = ["truth_x", "truth_y", "truth_z", "local_x", "local_y", "local_z", "fix_available",
+              "honest", "baseline_x"]
+    pd.testing.assert_frame_equal(rows[shared], other[shared])
+    key = ["epoch", "uav", "neighbour"]
+    both = msgs.merge(other_msgs, on=key, suffixes=("", "_b"))
+    assert len(both) == len(msgs) == len(other_msgs)
+    np.testing.assert_array_equal(both["range_m"], both["range_m_b"])
+    assert not np.allclose(rows["refined_err"].fillna(0), other["refined_err"].fillna(0))
+
+
+def test_node_config_follows_preset_trust_and_links():
+    s = sim.Scenario.paper().with_(links={"max_neighbours": 4}, refine={"trust": False})
+    cfg = sim.node_config(s)
+    assert cfg.max_neighbours == 4 and not cfg.trust.enabled
+    assert cfg.refine == fr.RefineConfig.paper()
+    assert sim.node_config(s.with_(refine={"preset": "default"})).refine == fr.RefineConfig()
+
+
+def test_rssi_link_model_runs_and_drops_weak_links():
+    s = sim.Scenario.paper().with_(links={"model": "rssi", "sensitivity_dbm": -60.0})
+    messages: list = []
+    rows = sim.run(s, 3, messages=messages)
+    msgs = pd.DataFrame(messages)
+    assert len(msgs) > 0 and ((msgs["quality"] > 0) & (msgs["quality"] <= 1)).all()
+    # at -60 dBm sensitivity, links past ~10 m rarely arrive: fewer messages than linear model
+    linear: list = []
+    sim.run(sim.Scenario.paper(), 3, messages=linear)
+    assert len(msgs) < 0.8 * len(linear)
+    assert rows["refined_err"].notna().sum() == rows["honest"].sum()
+
+
+def test_bad_run_arguments():
+    with pytest.raises(fr.FgRefineError, match="seed must be a non-negative integer"):
+        sim.run(sim.Scenario.paper(), -1)
+    with pytest.raises(fr.FgRefineError, match="scenario must be a sim.Scenario"):
+        sim.run({"world": {}}, 1)
