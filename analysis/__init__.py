@@ -1,0 +1,27 @@
+"""analysis: the paper's experiments, metrics, summary tables, figures and the fg-refine CLI."""
+
+from .experiments import (
+    DEFAULT_FRACTIONS,
+    ColdStartResult,
+    EnsembleResult,
+    SweepResult,
+    cold_start,
+    cold_start_scenario,
+    ensemble,
+    malicious_sweep,
+    run_many,
+    run_seeds,
+)
+
+__all__ = [
+    "DEFAULT_FRACTIONS",
+    "ColdStartResult",
+    "EnsembleResult",
+    "SweepResult",
+    "cold_start",
+    "cold_start_scenario",
+    "ensemble",
+    "malicious_sweep",
+    "run_many",
+    "run_seeds",
+]

@@ -1,0 +1,214 @@
+"""The ``fg-refine`` command: a thin layer over the analysis library.
+
+Each subcommand parses its arguments, calls the library function a notebook would call, and
+writes CSV tables and figures into ``--out``. Bad arguments, a bad config file or an unwritable
+output directory print one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import sim
+from fg_refine import FgRefineError
+
+from . import experiments as ex
+from . import figures as fg
+from .io import OutputError, prepare_out_dir, save_figure, write_csv
+from .progress import ProgressBar
+from .reproduce import paper_comparison
+
+__all__ = ["main", "build_parser"]
+
+#: The seed of the paper's representative run (Fig. 2).
+PAPER_SNAPSHOT_SEED = 570687052
+
+
+class UsageError(Exception):
+    """Bad command-line input: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _fractions(text: str) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated fractions like 0,0.1,0.2, got {text!r}") from None
+    if not values or any(not 0.0 <= v <= 1.0 for v in values):
+        raise argparse.ArgumentTypeError(f"fractions must lie in [0, 1], got {text!r}")
+    return values
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="fg-refine", description="Cooperative 3D position refinement for UAV "
+                     "swarms: simulate, run the paper's experiments, write tables and figures.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    common = _Parser(add_help=False)
+    common.add_argument("--preset", choices=sim.PRESETS,
+                        help="refinement preset (default: the config's, else paper)")
+    common.add_argument("--config", type=Path, metavar="FILE",
+                        help="scenario TOML; keys left out take the published values")
+    common.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                        help="output directory, created if missing (default: results)")
+    common.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+                        help="figure format (default: png)")
+    common.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    many = _Parser(add_help=False)
+    many.add_argument("--runs", type=_positive_int, default=100, help="runs (default 100)")
+    many.add_argument("--seed", type=_seed, default=0, help="master seed (default 0)")
+
+    p = sub.add_parser("run", parents=[common], help="one run: epochs.csv and the snapshot figure")
+    p.add_argument("--seed", type=_seed, default=PAPER_SNAPSHOT_SEED,
+                   help=f"seed (default {PAPER_SNAPSHOT_SEED}, the paper's Fig. 2 run)")
+    p.add_argument("--epoch", type=int, default=None, help="snapshot epoch (default: the last)")
+    p.set_defaults(handler=cmd_run)
+
+    p = sub.add_parser("ensemble", parents=[common, many], help="experiment 1 (paper Fig. 3)")
+    p.set_defaults(handler=cmd_ensemble)
+    p = sub.add_parser("cold-start", parents=[common, many], help="experiment 2: cold-start cohort")
+    p.set_defaults(handler=cmd_cold_start)
+    p = sub.add_parser("malicious", parents=[common, many], help="experiment 3 (paper Fig. 4)")
+    p.add_argument("--fractions", type=_fractions, default=list(ex.DEFAULT_FRACTIONS),
+                   help="malicious fractions (default 0,0.1,0.2,0.3,0.4,0.5)")
+    p.set_defaults(handler=cmd_malicious)
+    p = sub.add_parser("reproduce", parents=[common, many],
+                       help="all three experiments, every figure and paper_comparison.csv")
+    p.set_defaults(handler=cmd_reproduce)
+    return parser
+
+
+def _scenario(args, preset_default: str | None = None) -> sim.Scenario:
+    scenario = sim.Scenario.load(args.config) if args.config else sim.Scenario.paper()
+    preset = args.preset or preset_default
+    if preset:
+        scenario = scenario.with_(refine={"preset": preset})
+    return scenario
+
+
+def _progress(args, label: str):
+    return None if args.quiet else ProgressBar(label)
+
+
+def _say(args, text: str) -> None:
+    if not args.quiet:
+        print(text, file=sys.stderr)
+
+
+def cmd_run(args, out: Path) -> list[Path]:
+    scenario = _scenario(args)
+    rows = sim.run(scenario, args.seed)
+    written = [write_csv(rows, out / "epochs.csv")]
+    fig = fg.snapshot_figure(rows, args.epoch)
+    written.append(save_figure(fig, out / f"snapshot.{args.format}", args.format))
+    return written
+
+
+def _write_ensemble(args, out: Path, result: ex.EnsembleResult) -> list[Path]:
+    fig = fg.ensemble_figure(result.epochs)
+    return [write_csv(result.epochs, out / "ensemble_epochs.csv"),
+            write_csv(result.runs, out / "ensemble_runs.csv"),
+            save_figure(fig, out / f"ensemble.{args.format}", args.format)]
+
+
+def _write_cold(args, out: Path, result: ex.ColdStartResult) -> list[Path]:
+    fig = fg.cold_start_figure(result.epochs, result.runs)
+    return [write_csv(result.summary, out / "cold_start_summary.csv"),
+            write_csv(result.epochs, out / "cold_start_epochs.csv"),
+            write_csv(result.runs, out / "cold_start_runs.csv"),
+            save_figure(fig, out / f"cold_start.{args.format}", args.format)]
+
+
+def _write_sweep(args, out: Path, result: ex.SweepResult) -> list[Path]:
+    fig = fg.sweep_figure(result.table)
+    return [write_csv(result.table, out / "malicious_sweep.csv"),
+            write_csv(result.runs, out / "malicious_runs.csv"),
+            save_figure(fig, out / f"malicious_sweep.{args.format}", args.format)]
+
+
+def cmd_ensemble(args, out: Path) -> list[Path]:
+    result = ex.ensemble(_scenario(args), args.runs, args.seed, _progress(args, "ensemble"))
+    return _write_ensemble(args, out, result)
+
+
+def cmd_cold_start(args, out: Path) -> list[Path]:
+    result = ex.cold_start(_scenario(args), args.runs, args.seed, _progress(args, "cold-start"))
+    return _write_cold(args, out, result)
+
+
+def cmd_malicious(args, out: Path) -> list[Path]:
+    result = ex.malicious_sweep(_scenario(args), args.runs, args.seed, args.fractions,
+                                _progress(args, "malicious"))
+    return _write_sweep(args, out, result)
+
+
+def cmd_reproduce(args, out: Path) -> list[Path]:
+    scenario = _scenario(args, preset_default="paper")
+    rows = sim.run(scenario, PAPER_SNAPSHOT_SEED)
+    written = [write_csv(rows, out / "epochs.csv"),
+               save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
+                           args.format)]
+    ens = ex.ensemble(scenario, args.runs, args.seed, _progress(args, "ensemble"))
+    written += _write_ensemble(args, out, ens)
+    cold = ex.cold_start(scenario, args.runs, args.seed, _progress(args, "cold-start"))
+    written += _write_cold(args, out, cold)
+    sweep = ex.malicious_sweep(scenario, args.runs, args.seed, ex.DEFAULT_FRACTIONS,
+                               _progress(args, "malicious"))
+    written += _write_sweep(args, out, sweep)
+    comparison = paper_comparison(ens, cold, sweep)
+    written.append(write_csv(comparison, out / "paper_comparison.csv"))
+    if not args.quiet:
+        print(comparison.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        out = prepare_out_dir(args.out)
+        written = args.handler(args, out)
+    except UsageError as exc:
+        print(f"{exc}", file=sys.stderr)
+        return 2
+    except (FgRefineError, OutputError) as exc:
+        print(f"fg-refine: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fg-refine: interrupted; files already written are complete", file=sys.stderr)
+        return 130
+    _say(args, "wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,235 @@
+"""The paper's three experiments as library functions returning pandas tables.
+
+Each takes a base scenario (``sim.Scenario.paper()`` if None), a number of runs and a master
+seed. Run r of an experiment uses the seed ``run_seeds(seed, runs)[r]``, the same for every arm
+and every point of a sweep, so paired comparisons share truth, fixes and ranges.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+import sim
+
+from . import metrics as m
+
+__all__ = [
+    "run_seeds",
+    "run_many",
+    "cold_start_scenario",
+    "EnsembleResult",
+    "ColdStartResult",
+    "SweepResult",
+    "ensemble",
+    "cold_start",
+    "malicious_sweep",
+    "DEFAULT_FRACTIONS",
+]
+
+Progress = Callable[[int, int], None] | None
+
+#: Malicious fractions of the published sweep.
+DEFAULT_FRACTIONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+
+
+def run_seeds(master_seed: int, runs: int) -> list[int]:
+    """The seed of each run: word 0 of SeedSequence((master_seed, r)), independent of ``runs``."""
+    if isinstance(master_seed, bool) or not isinstance(master_seed, int | np.integer) \
+            or master_seed < 0:
+        raise sim.ScenarioError(f"seed must be a non-negative integer, got {master_seed!r}")
+    if isinstance(runs, bool) or not isinstance(runs, int | np.integer) or runs < 1:
+        raise sim.ScenarioError(f"runs must be a positive integer, got {runs!r}")
+    return [int(np.random.SeedSequence((int(master_seed), r)).generate_state(1)[0])
+            for r in range(int(runs))]
+
+
+def run_many(scenario: sim.Scenario, seeds: Sequence[int], progress: Progress = None,
+             offset: int = 0, total: int | None = None) -> pd.DataFrame:
+    """Concatenated tidy rows of ``sim.run(scenario, seeds[r], run_index=r)``."""
+    total = len(seeds) if total is None else total
+    frames = []
+    for r, seed in enumerate(seeds):
+        frames.append(sim.run(scenario, seed, run_index=r))
+        if progress is not None:
+            progress(offset + r + 1, total)
+    return pd.concat(frames, ignore_index=True)
+
+
+def _base(scenario: sim.Scenario | None) -> sim.Scenario:
+    if scenario is None:
+        return sim.Scenario.paper()
+    if not isinstance(scenario, sim.Scenario):
+        raise sim.ScenarioError(f"scenario must be a sim.Scenario, got {scenario!r}")
+    return scenario
+
+
+# --- experiment 1: ensemble (Fig. 3) ------------------------------------------------------------
+
+@dataclass(frozen=True)
+class EnsembleResult:
+    """``epochs``: per epoch mean / P10 / P90 over runs of the honest mean error, local and refined
+    (``ensemble_epochs.csv``). ``runs``: per run and epoch those honest means
+    (``ensemble_runs.csv``). ``rows``: the tidy rows of every run."""
+
+    epochs: pd.DataFrame
+    runs: pd.DataFrame
+    rows: pd.DataFrame
+
+
+def ensemble(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
+             progress: Progress = None) -> EnsembleResult:
+    """Experiment 1: the scenario as given (published: 20 % spoofers), ``runs`` runs."""
+    scenario = _base(scenario)
+    seeds = run_seeds(seed, runs)
+    rows = run_many(scenario, seeds, progress)
+    per_run = m.honest_epoch_means(rows)
+    per_run.insert(1, "seed", [seeds[r] for r in per_run["run"]])
+    epochs = m.per_epoch_band(per_run, {"local_err": "local", "refined_err": "refined"})
+    return EnsembleResult(epochs, per_run[["run", "seed", "epoch", "local_err", "refined_err"]],
+                          rows)
+
+
+# --- experiment 2: cold-start cohort ------------------------------------------------------------
+
+def cold_start_scenario(base: sim.Scenario | None = None, cohort_size: int = 4,
+                        cohort_epochs: int = 10) -> sim.Scenario:
+    """The cohort experiment's world: no spoofers, no random loss, no cold-start window for
+    anyone; ``cohort_size`` UAVs have no fix before ``cohort_epochs``."""
+    return _base(base).with_(
+        adversary={"fraction": 0.0},
+        fixes={"loss_probability": 0.0, "cold_epochs": 0, "cohort_size": cohort_size,
+               "cohort_epochs": cohort_epochs},
+    )
+
+
+SUMMARY_ROWS = ("cold_mean", "cold_p10", "cold_p90", "post_mean", "post_p10", "post_p90",
+                "better_pct_cold", "better_pct_post", "recovered_runs", "recovery_median",
+                "recovery_p90")
+
+
+@dataclass(frozen=True)
+class ColdStartResult:
+    """``summary``: metric, baseline, refined (``cold_start_summary.csv``). ``epochs``: per epoch
+    mean / P10 / P90 over runs of the cohort's mean error. ``runs``: per run the window means and
+    recovery epochs. ``rows``: the tidy rows."""
+
+    summary: pd.DataFrame
+    epochs: pd.DataFrame
+    runs: pd.DataFrame
+    rows: pd.DataFrame
+
+
+def cold_start(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
+               progress: Progress = None, cohort_size: int = 4, cold_epochs: int = 10,
+               recovery_threshold_m: float = 5.0, recovery_hold: int = 3) -> ColdStartResult:
+    """Experiment 2: the cohort of ``cohort_size`` UAVs without fixes in epochs 0..cold_epochs-1.
+
+    Windows: cold = epochs 0..cold_epochs-1, post = cold_epochs..last. Recovery: the first epoch
+    t >= cold_epochs whose cohort error is <= recovery_threshold_m for recovery_hold epochs.
+    """
+    scenario = cold_start_scenario(scenario, cohort_size, cold_epochs)
+    seeds = run_seeds(seed, runs)
+    rows = run_many(scenario, seeds, progress)
+    per_epoch = m.cohort_epoch_means(rows)
+    last = int(per_epoch["epoch"].max())
+    cols = ("baseline_err", "refined_err")
+    cold = m.window_means(per_epoch, 0, cold_epochs - 1, cols)
+    post = m.window_means(per_epoch, cold_epochs, last, cols)
+    rec_b = m.recovery_epochs(per_epoch, "baseline_err", cold_epochs, recovery_threshold_m,
+                              recovery_hold)
+    rec_r = m.recovery_epochs(per_epoch, "refined_err", cold_epochs, recovery_threshold_m,
+                              recovery_hold)
+    per_run = pd.DataFrame({
+        "run": cold["run"], "seed": [seeds[r] for r in cold["run"]],
+        "cold_baseline": cold["baseline_err"], "cold_refined": cold["refined_err"],
+        "post_baseline": post["baseline_err"].to_numpy(),
+        "post_refined": post["refined_err"].to_numpy(),
+        "recovery_baseline": rec_b.to_numpy(), "recovery_refined": rec_r.to_numpy(),
+    })
+
+    def stats(col: str) -> tuple[float, float, float]:
+        return m.band(per_run[col])
+
+    def rec(col: str) -> tuple[float, float, float]:
+        x = per_run[col].to_numpy()
+        x = x[np.isfinite(x)]
+        if x.size == 0:
+            return 0.0, float("nan"), float("nan")
+        return float(x.size), float(np.median(x)), float(np.percentile(x, 90))
+
+    cb, cr = stats("cold_baseline"), stats("cold_refined")
+    pb, pr = stats("post_baseline"), stats("post_refined")
+    rb, rr = rec("recovery_baseline"), rec("recovery_refined")
+    nan = float("nan")
+    values = {
+        "cold_mean": (cb[0], cr[0]), "cold_p10": (cb[1], cr[1]), "cold_p90": (cb[2], cr[2]),
+        "post_mean": (pb[0], pr[0]), "post_p10": (pb[1], pr[1]), "post_p90": (pb[2], pr[2]),
+        "better_pct_cold": (nan, m.better_share(per_run["cold_refined"],
+                                                per_run["cold_baseline"])),
+        "better_pct_post": (nan, m.better_share(per_run["post_refined"],
+                                                per_run["post_baseline"])),
+        "recovered_runs": (rb[0], rr[0]),
+        "recovery_median": (rb[1], rr[1]),
+        "recovery_p90": (rb[2], rr[2]),
+    }
+    summary = pd.DataFrame([(k, *values[k]) for k in SUMMARY_ROWS],
+                           columns=["metric", "baseline", "refined"])
+    epochs = m.per_epoch_band(per_epoch, {"baseline_err": "baseline", "refined_err": "refined"})
+    return ColdStartResult(summary, epochs, per_run, rows)
+
+
+# --- experiment 3: malicious sweep (Fig. 4) -----------------------------------------------------
+
+ARMS = ("trust", "no_trust")
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """``table``: fraction, arm, mean, p10, p90, runs of the final-epoch honest refined error
+    (``malicious_sweep.csv``). ``runs``: per fraction, arm and run that error."""
+
+    table: pd.DataFrame
+    runs: pd.DataFrame
+
+
+def _fractions(fractions: Sequence[float]) -> list[float]:
+    out = []
+    for f in fractions:
+        if isinstance(f, bool) or not isinstance(f, int | float) or not 0.0 <= f <= 1.0:
+            raise sim.ScenarioError(f"fractions must lie in [0, 1], got {f!r}")
+        out.append(float(f))
+    if not out:
+        raise sim.ScenarioError("fractions must not be empty")
+    return out
+
+
+def malicious_sweep(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
+                    fractions: Sequence[float] = DEFAULT_FRACTIONS,
+                    progress: Progress = None) -> SweepResult:
+    """Experiment 3: each fraction, each run seed twice (trust, no trust); metric: final-epoch
+    mean honest refined error."""
+    scenario = _base(scenario)
+    fracs = _fractions(fractions)
+    seeds = run_seeds(seed, runs)
+    total = len(fracs) * len(ARMS) * len(seeds)
+    done = 0
+    records = []
+    for f in fracs:
+        for arm in ARMS:
+            sc = scenario.with_(adversary={"fraction": f}, refine={"trust": arm == "trust"})
+            rows = run_many(sc, seeds, progress, offset=done, total=total)
+            done += len(seeds)
+            final = m.final_epoch_errors(rows)
+            for r, err in final.items():
+                records.append((f, arm, int(r), seeds[int(r)], float(err)))
+    per_run = pd.DataFrame(records, columns=["fraction", "arm", "run", "seed", "final_err"])
+    table = []
+    for (f, arm), group in per_run.groupby(["fraction", "arm"], sort=False):
+        mean, p10, p90 = m.band(group["final_err"])
+        table.append((f, arm, mean, p10, p90, int(group["final_err"].notna().sum())))
+    return SweepResult(pd.DataFrame(table, columns=["fraction", "arm", "mean", "p10", "p90",
+                                                    "runs"]), per_run)

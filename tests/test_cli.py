@@ -1,0 +1,134 @@
+"""The fg-refine command as a user runs it: subprocesses, files and their columns, bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+
+def fg(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "analysis", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=600)
+
+
+def test_run_writes_epochs_and_snapshot(tmp_path):
+    out = tmp_path / "new" / "dir"
+    res = fg("run", "--seed", "3", "--out", str(out), "--format", "svg")
+    assert res.returncode == 0, res.stderr
+    rows = pd.read_csv(out / "epochs.csv")
+    assert len(rows) == 300 and {"run", "seed", "epoch", "uav", "refined_err"} <= set(rows)
+    assert (rows["seed"] == 3).all()
+    assert (out / "snapshot.svg").read_text().lstrip().startswith("<?xml")
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_ensemble_contract(tmp_path):
+    res = fg("ensemble", "--runs", "3", "--seed", "5", "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert res.stderr == ""  # --quiet
+    ep = pd.read_csv(tmp_path / "ensemble_epochs.csv")
+    assert list(ep.columns) == ["epoch", "local_mean", "local_p10", "local_p90",
+                                "refined_mean", "refined_p10", "refined_p90"]
+    assert ep["epoch"].tolist() == list(range(30))
+    runs = pd.read_csv(tmp_path / "ensemble_runs.csv")
+    assert list(runs.columns) == ["run", "seed", "epoch", "local_err", "refined_err"]
+    assert len(runs) == 90 and runs["run"].nunique() == 3
+    # the per-epoch mean is the mean over runs of the per-run honest means
+    again = runs.groupby("epoch")["refined_err"].mean().to_numpy()
+    pd.testing.assert_series_equal(ep["refined_mean"], pd.Series(again, name="refined_mean"))
+    assert (tmp_path / "ensemble.png").stat().st_size > 1000
+
+
+def test_cold_start_contract(tmp_path):
+    res = fg("cold-start", "--runs", "3", "--seed", "1", "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    s = pd.read_csv(tmp_path / "cold_start_summary.csv")
+    assert list(s.columns) == ["metric", "baseline", "refined"]
+    assert s["metric"].tolist() == ["cold_mean", "cold_p10", "cold_p90", "post_mean", "post_p10",
+                                    "post_p90", "better_pct_cold", "better_pct_post",
+                                    "recovered_runs", "recovery_median", "recovery_p90"]
+    better = s[s["metric"].str.startswith("better_pct")]
+    assert better["baseline"].isna().all() and better["refined"].between(0, 100).all()
+    raw = (tmp_path / "cold_start_summary.csv").read_text().splitlines()
+    assert any(line.startswith("better_pct_cold,,") for line in raw)
+    assert (tmp_path / "cold_start.png").exists()
+
+
+def test_malicious_contract(tmp_path):
+    res = fg("malicious", "--runs", "2", "--seed", "1", "--fractions", "0,0.3",
+             "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    t = pd.read_csv(tmp_path / "malicious_sweep.csv")
+    assert list(t.columns) == ["fraction", "arm", "mean", "p10", "p90", "runs"]
+    assert sorted(zip(t["fraction"], t["arm"], strict=True)) == [
+        (0.0, "no_trust"), (0.0, "trust"), (0.3, "no_trust"), (0.3, "trust")]
+    assert (t["runs"] == 2).all() and (t["p10"] <= t["mean"]).all()
+    assert (tmp_path / "malicious_sweep.png").exists()
+
+
+def test_reproduce_writes_everything(tmp_path):
+    res = fg("reproduce", "--runs", "2", "--seed", "2", "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    for name in ("epochs.csv", "snapshot.png", "ensemble_epochs.csv", "ensemble_runs.csv",
+                 "ensemble.png", "cold_start_summary.csv", "cold_start.png",
+                 "malicious_sweep.csv", "malicious_sweep.png", "paper_comparison.csv"):
+        assert (tmp_path / name).exists(), name
+    comp = pd.read_csv(tmp_path / "paper_comparison.csv")
+    assert list(comp.columns) == ["quantity", "published", "reproduced"]
+    assert comp.set_index("quantity").loc["ensemble_epoch0_refined_m", "published"] == 10.55
+    assert len(comp) == 23
+
+
+def test_config_and_preset(tmp_path):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[world]\nn_uavs = 6\nepochs = 4\n[refine]\npreset = \"default\"\n")
+    res = fg("run", "--config", str(cfg), "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert len(pd.read_csv(tmp_path / "epochs.csv")) == 24
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["ensemble", "--runs", "0"], "--runs: expected a positive integer, got '0'"),
+        (["malicious", "--fractions", "0,2"], "fractions must lie in [0, 1]"),
+        (["malicious", "--fractions", "a,b"], "expected comma-separated fractions"),
+        (["run", "--seed", "-4"], "expected a non-negative integer"),
+        (["frobnicate"], "invalid choice: 'frobnicate'"),
+        (["run", "--preset", "best"], "invalid choice: 'best'"),
+        (["run", "--config", "does-not-exist.toml"], "cannot read scenario file"),
+    ],
+)
+def test_bad_arguments_one_line_exit_2(tmp_path, args, needle):
+    res = fg(*args, "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_bad_config_file_names_key(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[world]\nn_uavs = 10\nspeed = 3\n")
+    res = fg("ensemble", "--config", str(cfg), "--runs", "1", "--out", str(tmp_path / "o"))
+    assert res.returncode == 2
+    assert res.stderr.strip() == (f"fg-refine: error: {cfg}: unknown key world.speed; [world] "
+                                  "has box_m, dt_s, epochs, n_uavs")
+
+
+def test_unwritable_output_directory(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    res = fg("run", "--out", str(blocker / "sub"))
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert "cannot write to output directory" in res.stderr
+
+
+def test_progress_bar_on_stderr_for_long_work(tmp_path):
+    res = fg("ensemble", "--runs", "30", "--out", str(tmp_path))
+    assert res.returncode == 0
+    assert "ensemble: 30/30 runs 100.0%" in res.stderr

@@ -1,0 +1,74 @@
+"""Metric functions on hand-made tables."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis import metrics as m
+
+
+def rows_table():
+    # 2 runs x 2 epochs x 3 UAVs; UAV 2 malicious; UAV 1 has no fix in run 0 epoch 1
+    recs = []
+    for run in (0, 1):
+        for epoch in (0, 1):
+            for uav in range(3):
+                local = float(10 * run + epoch + uav)
+                if run == 0 and epoch == 1 and uav == 1:
+                    local = math.nan
+                recs.append(dict(run=run, epoch=epoch, uav=uav, honest=uav != 2,
+                                 cohort=uav == 0, local_err=local,
+                                 refined_err=float(run + epoch + uav) / 2,
+                                 baseline_err=float(10 + uav)))
+    return pd.DataFrame(recs)
+
+
+def test_honest_epoch_means_by_hand():
+    out = m.honest_epoch_means(rows_table()).set_index(["run", "epoch"])
+    assert out.loc[(0, 0), "local_err"] == pytest.approx(0.5)   # (0 + 1) / 2
+    assert out.loc[(0, 1), "local_err"] == pytest.approx(1.0)   # UAV 1 missing: only UAV 0
+    assert out.loc[(1, 1), "local_err"] == pytest.approx(11.5)  # (11 + 12) / 2
+    assert out.loc[(1, 0), "refined_err"] == pytest.approx(0.75)  # (0.5 + 1.0) / 2
+
+
+def test_band_by_hand():
+    mean, p10, p90 = m.band([1.0, 2.0, 3.0, 4.0, 5.0, np.nan])
+    assert (mean, p10, p90) == pytest.approx((3.0, 1.4, 4.6))
+    assert all(math.isnan(x) for x in m.band([np.nan]))
+
+
+def test_per_epoch_band_columns():
+    per_run = pd.DataFrame({"run": [0, 1, 0, 1], "epoch": [0, 0, 1, 1],
+                            "a": [1.0, 3.0, 2.0, 6.0]})
+    out = m.per_epoch_band(per_run, {"a": "x"})
+    assert list(out.columns) == ["epoch", "x_mean", "x_p10", "x_p90"]
+    assert out["x_mean"].tolist() == [2.0, 4.0]
+    assert out["x_p10"].tolist() == pytest.approx([1.2, 2.4])
+
+
+def test_cohort_window_and_better_share():
+    per_epoch = m.cohort_epoch_means(rows_table())
+    assert per_epoch["baseline_err"].tolist() == [10.0] * 4
+    w = m.window_means(per_epoch, 0, 0, ["refined_err"])
+    assert w["refined_err"].tolist() == [0.0, 0.5]
+    assert m.better_share(pd.Series([1.0, 5.0, 2.0]), pd.Series([2.0, 4.0, 3.0])) == \
+        pytest.approx(200 / 3)
+
+
+def test_recovery_epochs_by_hand():
+    errs = {0: [9, 9, 9, 9, 9, 9, 9, 9, 9, 9, 6, 4, 4, 6, 4, 4, 4, 9],   # recovers at 14
+            1: [1] * 18,                                                 # at 10 (starts at 10)
+            2: [9] * 16 + [4, 4]}                                        # never (only 2 left)
+    per = pd.DataFrame([dict(run=r, epoch=t, e=v) for r, vals in errs.items()
+                        for t, v in enumerate(vals)])
+    rec = m.recovery_epochs(per, "e", start=10, threshold_m=5.0, hold=3)
+    assert rec[0] == 14 and rec[1] == 10 and math.isnan(rec[2])
+
+
+def test_final_epoch_errors():
+    out = m.final_epoch_errors(rows_table())
+    assert out.tolist() == pytest.approx([0.75, 1.25])  # run 0: (0.5 + 1) / 2; run 1: (1 + 1.5) / 2
