@@ -1,0 +1,26 @@
+"""The notebooks run top to bottom in a fresh kernel (with few runs), so they cannot rot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+
+
+@pytest.mark.parametrize("name", ["01_quickstart.ipynb", "02_reproduce_paper.ipynb"])
+def test_notebook_runs(name, monkeypatch, tmp_path):
+    monkeypatch.setenv("FG_REFINE_RUNS", "3")
+    nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    NotebookClient(nb, timeout=600, kernel_name="python3",
+                   resources={"metadata": {"path": str(tmp_path)}}).execute()
+    outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.get("outputs", [])]
+    assert not [o for o in outputs if o.get("output_type") == "error"]
+    images = [o for o in outputs if "image/png" in o.get("data", {})]
+    assert len(images) >= (1 if name.startswith("01") else 4)
+    if name.startswith("01"):
+        text = "".join(o.get("text", "") for o in outputs)
+        assert "flagged=[9]" in text  # the spoofer is caught
