@@ -12,6 +12,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+import pandas as pd
+
 import sim
 from fg_refine import FgRefineError
 
@@ -19,7 +21,7 @@ from . import experiments as ex
 from . import figures as fg
 from .io import OutputError, prepare_out_dir, save_figure, write_csv
 from .progress import ProgressBar
-from .reproduce import paper_comparison
+from .reproduce import paper_comparison, spread_table
 
 __all__ = ["main", "build_parser"]
 
@@ -104,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", parents=[common, many],
                        help="all three experiments, every figure and paper_comparison.csv")
     p.set_defaults(handler=cmd_reproduce)
+
+    p = sub.add_parser("spread", help="set several reproduce outputs beside the published numbers")
+    p.add_argument("dirs", nargs="+", type=Path, metavar="DIR",
+                   help="output directories of `fg-refine reproduce` (different --seed)")
+    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                   help="where reproduction_spread.csv goes (default: results)")
+    p.add_argument("--quiet", action="store_true", help="do not print the table")
+    p.set_defaults(handler=cmd_spread)
     return parser
 
 
@@ -189,6 +199,22 @@ def cmd_reproduce(args, out: Path) -> list[Path]:
     if not args.quiet:
         print(comparison.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     return written
+
+
+def cmd_spread(args, out: Path) -> list[Path]:
+    frames = []
+    for d in args.dirs:
+        path = d / "paper_comparison.csv"
+        try:
+            frames.append(pd.read_csv(path))
+        except (OSError, pd.errors.ParserError) as exc:
+            raise UsageError(f"fg-refine spread: cannot read {path}: {exc}") from None
+    if len(frames) < 2:
+        raise UsageError("fg-refine spread: give at least two reproduce output directories")
+    table = spread_table(frames)
+    if not args.quiet:
+        print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    return [write_csv(table, out / "reproduction_spread.csv")]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import numpy as np
 import pandas as pd
 
 from .experiments import ColdStartResult, EnsembleResult, SweepResult
 
-__all__ = ["PUBLISHED", "paper_comparison"]
+__all__ = ["PUBLISHED", "paper_comparison", "spread_table"]
 
 #: Every number the paper publishes for its three experiments (metres, % of runs, epochs).
 PUBLISHED: dict[str, float] = {
@@ -76,3 +79,23 @@ def paper_comparison(ens: EnsembleResult, cold: ColdStartResult,
     }
     return pd.DataFrame([(q, PUBLISHED[q], float(got[q])) for q in PUBLISHED],
                         columns=["quantity", "published", "reproduced"])
+
+
+def spread_table(comparisons: Sequence[pd.DataFrame]) -> pd.DataFrame:
+    """Set several reproductions (``paper_comparison`` tables of different master seeds) beside
+    the published numbers: per quantity the mean, standard deviation (ddof=1), min and max over
+    the reproductions, and whether the published value lies within three standard deviations of
+    their mean (``within_3sd``)."""
+    if len(comparisons) < 2:
+        raise ValueError(f"need at least two reproductions, got {len(comparisons)}")
+    stacked = pd.concat([c.assign(rep=k) for k, c in enumerate(comparisons)], ignore_index=True)
+    out = []
+    for quantity, group in stacked.groupby("quantity", sort=False):
+        values = group["reproduced"].to_numpy(dtype=float)
+        published = float(group["published"].iloc[0])
+        mean = float(np.mean(values))
+        sd = float(np.std(values, ddof=1))
+        out.append((quantity, published, mean, sd, float(values.min()), float(values.max()),
+                    abs(published - mean) <= 3.0 * sd))
+    return pd.DataFrame(out, columns=["quantity", "published", "mean", "sd", "min", "max",
+                                      "within_3sd"])

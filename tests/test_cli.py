@@ -132,3 +132,19 @@ def test_progress_bar_on_stderr_for_long_work(tmp_path):
     res = fg("ensemble", "--runs", "30", "--out", str(tmp_path))
     assert res.returncode == 0
     assert "ensemble: 30/30 runs 100.0%" in res.stderr
+
+
+def test_spread_of_reproductions(tmp_path):
+    for k, v in enumerate((4.0, 5.0)):
+        d = tmp_path / f"r{k}"
+        d.mkdir()
+        pd.DataFrame({"quantity": ["x"], "published": [4.4], "reproduced": [v]}).to_csv(
+            d / "paper_comparison.csv", index=False)
+    res = fg("spread", str(tmp_path / "r0"), str(tmp_path / "r1"), "--out", str(tmp_path),
+             "--quiet")
+    assert res.returncode == 0, res.stderr
+    t = pd.read_csv(tmp_path / "reproduction_spread.csv")
+    assert t.loc[0, "mean"] == 4.5 and bool(t.loc[0, "within_3sd"])
+    res = fg("spread", str(tmp_path / "r0"), str(tmp_path / "missing"), "--out", str(tmp_path))
+    assert res.returncode == 2 and "cannot read" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1

@@ -72,3 +72,17 @@ def test_recovery_epochs_by_hand():
 def test_final_epoch_errors():
     out = m.final_epoch_errors(rows_table())
     assert out.tolist() == pytest.approx([0.75, 1.25])  # run 0: (0.5 + 1) / 2; run 1: (1 + 1.5) / 2
+
+
+def test_spread_table_by_hand():
+    from analysis.reproduce import spread_table
+
+    reps = [pd.DataFrame({"quantity": ["a", "b"], "published": [1.0, 10.5],
+                          "reproduced": [v, 2 * v]}) for v in (1.0, 2.0, 3.0)]
+    out = spread_table(reps).set_index("quantity")
+    assert out.loc["a", "mean"] == 2.0 and out.loc["a", "sd"] == 1.0
+    assert bool(out.loc["a", "within_3sd"])          # |1 - 2| <= 3
+    assert out.loc["b", "sd"] == 2.0 and not bool(out.loc["b", "within_3sd"])  # |10.5 - 4| > 6
+    assert (out.loc["b", "min"], out.loc["b", "max"]) == (2.0, 6.0)
+    with pytest.raises(ValueError, match="at least two"):
+        spread_table(reps[:1])
