@@ -56,6 +56,8 @@ class RefineConfig(_Validated):
         range Jacobian is undefined there).
     keep_best : on a solve that does not converge, return the lowest-cost iterate (True) or the
         last finite one (False, the published rule).
+    line_search : halve a Gauss-Newton step until the cost does not increase (backtracking), so
+        weak, flat priors cannot make the iteration oscillate. The published step has none.
     """
 
     max_iterations: int = 20
@@ -67,6 +69,7 @@ class RefineConfig(_Validated):
     covariance_rule: str = "marginal"
     coincident_tol_m: float = 1e-8
     keep_best: bool = True
+    line_search: bool = True
 
     def __post_init__(self) -> None:
         v.integer("RefineConfig.max_iterations", self.max_iterations, low=1)
@@ -78,8 +81,10 @@ class RefineConfig(_Validated):
             v.real("RefineConfig.kernel_param", self.kernel_param, low=0.0, low_open=True)
         v.choice("RefineConfig.covariance_rule", self.covariance_rule, COVARIANCE_RULES)
         v.real("RefineConfig.coincident_tol_m", self.coincident_tol_m, low=0.0, low_open=True)
-        if not isinstance(self.keep_best, bool):
-            raise FgRefineError(f"RefineConfig.keep_best must be a bool, got {self.keep_best!r}")
+        for name in ("keep_best", "line_search"):
+            if not isinstance(getattr(self, name), bool):
+                raise FgRefineError(
+                    f"RefineConfig.{name} must be a bool, got {getattr(self, name)!r}")
 
     @property
     def kernel_threshold(self) -> float | None:
@@ -93,7 +98,7 @@ class RefineConfig(_Validated):
         """The published step: I = 6, ||Delta|| < 1e-4 m, eps = 1e-3 in every step and in the
         covariance (H + 1e-3 I)^-1, prior (Sigma~ + 1e-6 I)^-1, plain least squares."""
         return cls(max_iterations=6, step_tolerance_m=1e-4, damping=1e-3, prior_jitter_m2=1e-6,
-                   kernel="none", covariance_rule="damped", keep_best=False)
+                   kernel="none", covariance_rule="damped", keep_best=False, line_search=False)
 
 
 @dataclass(frozen=True)

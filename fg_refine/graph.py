@@ -13,6 +13,9 @@ Delta y_j = 0:
 
     H = A_x^T A_x,   A_x^T b = -g,   (H + eps I) Delta = -g,   x <- x + Delta.
 
+With ``line_search`` each step is halved until the graph's error does not increase (at most
+MAX_HALVINGS times; if none decreases it, the solve stops there), so the cost never grows.
+
 ``GaussNewtonOptimizer`` cannot add eps I to every step (the published damping) and would need an
 equality constraint per neighbour, so the iteration runs here on GTSAM's own linearisation. The
 refined covariance is (H + eps I)^-1 of the last linearisation (``damped``) or H(x^)^-1 at the
@@ -35,6 +38,12 @@ __all__ = ["X", "build_graph", "solve"]
 
 #: Key of the UAV's own position; neighbour k (0-based) is key k + 1.
 X = 0
+
+#: Line search: at most this many halvings of a Gauss-Newton step (down to 2^-10 of it).
+MAX_HALVINGS = 10
+#: Line search: a step is accepted when cost <= (1 + COST_RTOL) * current cost, so that rounding
+#: near the optimum (cost differences of a few ulps) never rejects a step.
+COST_RTOL = 1e-12
 
 _MESTIMATORS = {
     "huber": gtsam.noiseModel.mEstimator.Huber,
@@ -180,7 +189,9 @@ def solve(prior: Prior, neighbours: Sequence[Neighbour], config: RefineConfig) -
         return np.array(near) if any(near) else None
 
     px, py, pz = prior.position.tolist()
-    best, best_cost = (px, py, pz), graph.error(values) if keep_best else math.inf
+    line_search = config.line_search
+    cur_cost = graph.error(values) if (keep_best or line_search) else math.inf
+    best, best_cost = (px, py, pz), cur_cost
     last_h: list[list[float]] | None = None
     converged = False
     iterations = 0
@@ -191,19 +202,35 @@ def solve(prior: Prior, neighbours: Sequence[Neighbour], config: RefineConfig) -
         chol = _cholesky3(h_list, damping)
         if chol is None:
             break
-        rhs_list = rhs.tolist()
-        dx, dy, dz = _solve_chol3(chol, rhs_list)
+        dx, dy, dz = _solve_chol3(chol, rhs.tolist())
         qx, qy, qz = px + dx, py + dy, pz + dz
         if not (math.isfinite(qx) and math.isfinite(qy) and math.isfinite(qz)):
             break
+        step_sq = dx * dx + dy * dy + dz * dz
         last_h = h_list
+        if line_search and step_sq >= tol_sq:
+            # Backtracking: halve the step until the cost does not increase.
+            values.update(X, np.array((qx, qy, qz)))
+            cost = graph.error(values)
+            limit = cur_cost * (1.0 + COST_RTOL)
+            halvings = 0
+            while not cost <= limit and halvings < MAX_HALVINGS:
+                dx, dy, dz = 0.5 * dx, 0.5 * dy, 0.5 * dz
+                qx, qy, qz = px + dx, py + dy, pz + dz
+                values.update(X, np.array((qx, qy, qz)))
+                cost = graph.error(values)
+                halvings += 1
+            if not cost <= limit:
+                break  # no descent along the Gauss-Newton direction: stop where we are
+            cur_cost = cost
         px, py, pz = qx, qy, qz
         if keep_best:
-            values.update(X, np.array((px, py, pz)))
-            cost = graph.error(values)
-            if cost < best_cost:
-                best, best_cost = (px, py, pz), cost
-        if dx * dx + dy * dy + dz * dz < tol_sq:
+            if not (line_search and step_sq >= tol_sq):
+                values.update(X, np.array((px, py, pz)))
+                cur_cost = graph.error(values)
+            if cur_cost < best_cost:
+                best, best_cost = (px, py, pz), cur_cost
+        if step_sq < tol_sq:
             converged = True
             break
     final = np.array((px, py, pz) if converged or not keep_best else best)

@@ -95,9 +95,10 @@ class PrrWindow:
         return sum(r for _, r in self._log) / expected
 
 
-def _sort_key(nb: Neighbour) -> tuple[float, str, str]:
-    # Highest quality first; ties broken by id so that input order never matters.
-    return (-nb.weight, type(nb.id).__name__, repr(nb.id))
+def _sort_key(nb: Neighbour) -> tuple:
+    # Highest quality first; ties broken by id (ints before strs, each in its natural order) so
+    # that input order never matters.
+    return (-nb.weight, 0, nb.id, "") if isinstance(nb.id, int) else (-nb.weight, 1, 0, nb.id)
 
 
 def select_neighbours(

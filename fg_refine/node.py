@@ -125,9 +125,8 @@ class UavNode:
         )
         if not selected:
             if cfg.no_neighbour_rule == "fix_or_previous":
-                state = (
-                    RefinedState(fix.position, fix.covariance) if fix is not None else self._state
-                )
+                kept = fix if fix is not None else self._state
+                state = RefinedState(kept.position, kept.covariance)
             else:
                 state = RefinedState(prior.position, prior.covariance)
             self._state = state

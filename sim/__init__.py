@@ -2,7 +2,7 @@
 ranging, adversaries, message exchange) and the run loop that yields tidy tables."""
 
 from .adversary import ATTACK_MODELS, Spoofing, make_attack
-from .run import COLUMNS, node_config, run
+from .run import BACKENDS, COLUMNS, node_config, run, run_many_lockstep
 from .scenario import (
     ATTACKS,
     PRESETS,
@@ -21,6 +21,7 @@ from .world import STREAMS, streams
 __all__ = [
     "ATTACKS",
     "ATTACK_MODELS",
+    "BACKENDS",
     "Spoofing",
     "make_attack",
     "COLUMNS",
@@ -37,5 +38,6 @@ __all__ = [
     "World",
     "node_config",
     "run",
+    "run_many_lockstep",
     "streams",
 ]

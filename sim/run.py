@@ -1,29 +1,37 @@
-"""One simulated run: ``run(scenario, seed)`` steps one ``fg_refine.UavNode`` per UAV through the
-epochs and returns one tidy row per (epoch, UAV).
+"""Simulated runs: ``run(scenario, seed)`` for one, ``run_many_lockstep(scenario, seeds)`` for many
+stepped together. Both return one tidy row per (run, epoch, UAV) with the columns ``COLUMNS``.
 
 Per epoch t (paper-scenario.md): the truth moves; each UAV gets its fix (cold start, losses,
 cohort outages); every UAV hears each other UAV within the link radius, with the range measured
 to it and the state it broadcast at the end of the previous epoch (honest: its refined position
 and covariance; malicious: an attack); each honest UAV's node refines. Malicious UAVs run no node
-(their refined columns are NaN). Columns: see ``COLUMNS``.
+(their refined columns are NaN).
+
+Two estimator backends give the same tables: ``gtsam`` steps one ``fg_refine.UavNode`` per UAV
+(the GTSAM graph per UAV and epoch), ``batch`` steps all UAVs of all runs together with
+``fg_refine.swarm.SwarmNodes`` (the vectorised solver).
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
 
 import fg_refine as fr
+from fg_refine.swarm import MODE_CODES, Candidates, SwarmNodes
 
 from .adversary import make_attack
 from .scenario import Scenario
-from .world import Truth, range_sigma, streams
+from .world import RunDraws, links_within, range_sigma, reflect
 
-__all__ = ["run", "COLUMNS", "node_config"]
+__all__ = ["run", "run_many_lockstep", "COLUMNS", "BACKENDS", "node_config"]
 
-#: The tidy columns of ``run``: metres, m^2, seconds; NaN where a value does not exist.
+#: Estimator backends of the run loop.
+BACKENDS = ("gtsam", "batch")
+
+#: The tidy columns of a run: metres, m^2, seconds; NaN where a value does not exist.
 COLUMNS = {
     "run": "run index within an experiment (0 for a single run)",
     "seed": "the seed of this run",
@@ -48,6 +56,7 @@ COLUMNS = {
     "n_flagged": "selected neighbours flagged by trust",
     "n_flagged_malicious": "of those, truly malicious",
 }
+_MODE_NAMES = np.array(["fix", "low_confidence", "loss", ""], dtype=object)
 
 
 def node_config(scenario: Scenario) -> fr.NodeConfig:
@@ -60,155 +69,256 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
 
 
 def _cov_diag(scale: np.ndarray, vertical: float) -> np.ndarray:
-    """(N, 3, 3) covariances diag(s^2, s^2, (vertical s)^2)."""
-    n = scale.shape[0]
-    cov = np.zeros((n, 3, 3))
-    cov[:, 0, 0] = cov[:, 1, 1] = scale**2
-    cov[:, 2, 2] = (vertical * scale) ** 2
+    """(..., 3, 3) covariances diag(s^2, s^2, (vertical s)^2)."""
+    cov = np.zeros((*scale.shape, 3, 3))
+    cov[..., 0, 0] = cov[..., 1, 1] = scale**2
+    cov[..., 2, 2] = (vertical * scale) ** 2
     return cov
 
 
-def run(scenario: Scenario, seed: int, run_index: int = 0,
-        messages: list | None = None) -> pd.DataFrame:
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise fr.FgRefineError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def run(scenario: Scenario, seed: int, run_index: int = 0, messages: list | None = None,
+        backend: str = "gtsam") -> pd.DataFrame:
     """Simulate one run and return its tidy rows (``COLUMNS``), epoch-major, UAV-minor.
 
     ``messages``: if a list is given, one dict per message an honest UAV received is appended to
-    it (epoch, uav, neighbour, malicious, true_range_m, range_m, range_sigma_m, quality,
+    it (run, epoch, uav, neighbour, malicious, true_range_m, range_m, range_sigma_m, quality, the
     reported position ``reported_x/y/z`` and the sender's ``truth_x/y/z``), for inspection.
     """
+    return run_many_lockstep(scenario, [seed], run_offset=run_index, messages=messages,
+                             backend=backend)
+
+
+class _Links:
+    """Link quality of every heard ordered pair of one epoch, for one run."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.lk = scenario.links
+        self.prr: dict[tuple[int, int], fr.PrrWindow] = {}
+
+    def quality(self, i, j, dist, rng) -> tuple[np.ndarray, np.ndarray]:
+        """(q, arrived) per pair. Linear: q = max(0, 1 - d / R), all arrive. RSSI: eq. 3."""
+        lk = self.lk
+        if lk.model == "linear":
+            return np.maximum(0.0, 1.0 - dist / lk.radius_m), np.ones(dist.shape, dtype=bool)
+        shadow = rng.normal(0.0, 1.0, dist.shape)
+        rssi = (lk.rssi_1m_dbm - 10.0 * lk.path_loss_exponent * np.log10(np.maximum(dist, 0.1))
+                + lk.shadowing_db * shadow)
+        arrived = rssi >= lk.sensitivity_dbm
+        q = np.zeros(dist.shape)
+        for k in range(dist.size):
+            window = self.prr.setdefault((int(i[k]), int(j[k])), fr.PrrWindow(lk.prr_window))
+            window.record(1, int(arrived[k]))
+            if arrived[k]:
+                q[k] = fr.link_quality(
+                    fr.rssi_quality(float(rssi[k]), lk.rssi_floor_dbm, lk.rssi_ceiling_dbm),
+                    window.prr, lk.alpha)
+        return q, arrived
+
+
+def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int = 0,
+                      messages: list | None = None, backend: str = "batch") -> pd.DataFrame:
+    """Simulate ``len(seeds)`` runs of one scenario stepped together; run r uses ``seeds[r]``
+    and gets run index ``run_offset + r``. The rows equal those of ``run`` for each seed."""
     if not isinstance(scenario, Scenario):
         raise fr.FgRefineError(f"scenario must be a sim.Scenario, got {scenario!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise fr.FgRefineError(f"seed must be a non-negative integer, got {seed!r}")
-    seed = int(seed)
-    rng = streams(seed)
-    w, fx, lk, adv = scenario.world, scenario.fixes, scenario.links, scenario.adversary
-    n, epochs, dt = w.n_uavs, w.epochs, w.dt_s
-
-    truth = Truth.initial(scenario, rng["motion"])
-    scale = rng["scales"].uniform(fx.scale_min_m, fx.scale_max_m, n)
-    n_bad = int(round(adv.fraction * n))
-    malicious = np.zeros(n, dtype=bool)
-    malicious[rng["adversary_choice"].choice(n, size=n_bad, replace=False)] = True
-    honest = ~malicious
-    cohort = np.zeros(n, dtype=bool)
-    if fx.cohort_size:
-        cohort[rng["cohort"].choice(n, size=min(fx.cohort_size, n), replace=False)] = True
-
-    # The state before epoch 0: truth + N(0, s^2) per axis, covariance diag(s^2, s^2, (1.5 s)^2).
-    init_pos = truth.position + rng["initial"].normal(0.0, 1.0, (n, 3)) * scale[:, None]
-    init_cov = _cov_diag(scale, fx.vertical_factor)
+    if backend not in BACKENDS:
+        raise fr.FgRefineError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    seeds = [_check_seed(s) for s in seeds]
+    if not seeds:
+        raise fr.FgRefineError("seeds must not be empty")
+    w, fx, lk = scenario.world, scenario.fixes, scenario.links
+    n, epochs, dt, r_count = w.n_uavs, w.epochs, w.dt_s, len(seeds)
+    draws = [RunDraws(scenario, s) for s in seeds]
+    attack = make_attack(scenario.adversary)
+    links = [_Links(scenario) for _ in seeds]
     config = node_config(scenario)
-    nodes = [fr.UavNode(config, initial=fr.Prior(init_pos[i], init_cov[i])) if honest[i] else None
-             for i in range(n)]
-    baseline = init_pos.copy()
-    broadcast_pos = init_pos.copy()
-    broadcast_cov = init_cov.copy()
-    prr = {}
 
-    rows = {name: np.empty(epochs * n, dtype=object if name == "mode" else float)
-            for name in COLUMNS}
-    radius = lk.radius_m
-    attack = make_attack(adv)
+    pos = np.stack([d.truth0 for d in draws])            # (R, N, 3)
+    vel = np.stack([d.velocity0 for d in draws])
+    scale = np.stack([d.scale for d in draws])           # (R, N)
+    malicious = np.stack([d.malicious for d in draws])
+    honest = ~malicious
+    cohort = np.stack([d.cohort for d in draws])
+    init = np.stack([d.initial for d in draws])
+    init_cov = _cov_diag(scale, fx.vertical_factor)
+    accel = np.stack([d.accel for d in draws])           # (R, T, N, 3)
+    fix_noise = np.stack([d.fix_noise for d in draws])
+    loss_u = np.stack([d.loss_u for d in draws])
+
+    b = r_count * n
+    flat_honest = honest.reshape(b)
+    if backend == "batch":
+        swarm = SwarmNodes(config, init.reshape(b, 3), init_cov.reshape(b, 3, 3), id_space=n)
+    else:
+        nodes = [fr.UavNode(config, initial=fr.Prior(init.reshape(b, 3)[k],
+                                                     init_cov.reshape(b, 3, 3)[k]))
+                 if flat_honest[k] else None for k in range(b)]
+    broadcast_pos = init.copy()
+    broadcast_cov = init_cov.copy()
+    baseline = init.copy()
+
+    shape = (r_count, epochs, n)
+    out = {name: np.full(shape, np.nan) for name in COLUMNS if name != "mode"}
+    out["mode"] = np.full(shape, 3, dtype=np.int8)
+    tt = np.arange(epochs)
+    out["run"][:] = (run_offset + np.arange(r_count))[:, None, None]
+    out["seed"][:] = np.array(seeds, dtype=float)[:, None, None]
+    out["epoch"][:] = tt[None, :, None]
+    out["uav"][:] = np.arange(n)[None, None, :]
+    out["honest"][:] = honest[:, None, :]
+    out["cohort"][:] = cohort[:, None, :]
+
     for t in range(epochs):
-        truth.step(scenario, rng["motion"])
-        p_true = truth.position
+        vel += accel[:, t]
+        np.clip(vel, -scenario.motion.speed_clip_mps, scenario.motion.speed_clip_mps, out=vel)
+        pos += vel * dt
+        reflect(pos, vel, w.box_m)
         cold_window = t < fx.cold_epochs
         s_eff = scale * (fx.cold_factor if cold_window else 1.0)
-        noise = rng["fix_noise"].normal(0.0, 1.0, (n, 3))
-        fix_pos = p_true + noise * np.column_stack([s_eff, s_eff, fx.vertical_factor * s_eff])
+        fix_pos = pos + fix_noise[:, t] * np.stack([s_eff, s_eff, fx.vertical_factor * s_eff], -1)
         fix_cov = _cov_diag(s_eff, fx.vertical_factor)
-        lost = rng["loss"].random(n) < fx.loss_probability
-        missing = (lost & (t >= fx.cold_epochs)) | (cohort & (t < fx.cohort_epochs))
+        missing = ((loss_u[:, t] < fx.loss_probability) & (t >= fx.cold_epochs)) | \
+            (cohort & (t < fx.cohort_epochs))
+        available = ~missing
         cold = cold_window | (cohort & (t < fx.cohort_epochs))
+        baseline = np.where(available[..., None], fix_pos, baseline)
 
-        diff = p_true[:, None, :] - p_true[None, :, :]
-        dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-        sig = range_sigma(dist, scenario)
-        ranges = np.maximum(dist + rng["ranging"].normal(0.0, 1.0, (n, n)) * sig, 0.0)
-        spoof_pos, spoof_cov = attack.broadcast(p_true, malicious, rng["adversary_noise"])
-        shadow = rng["links"].normal(0.0, 1.0, (n, n)) if lk.model == "rssi" else None
+        # Messages: every ordered in-range pair, per run, in (i, j) order.
+        recv, send, rng_m, sig_m, q_m, run_of, rep_pos, rep_cov, mal_m = ([] for _ in range(9))
+        n_heard = np.zeros((r_count, n))
+        for r, d in enumerate(draws):
+            i, j = links_within(pos[r], lk.radius_m)
+            diff = pos[r, i] - pos[r, j]
+            dist = np.sqrt(np.einsum("pk,pk->p", diff, diff))
+            sig = range_sigma(dist, scenario)
+            noisy = np.maximum(dist + d.rng["ranging"].normal(0.0, 1.0, dist.shape) * sig, 0.0)
+            spoof_pos, spoof_cov = attack.broadcast(pos[r], malicious[r], d.rng["adversary_noise"])
+            n_heard[r] = np.bincount(i, minlength=n)
+            q, arrived = links[r].quality(i, j, dist, d.rng["links"])
+            keep = arrived & honest[r, i]
+            i, j, dist, sig, noisy, q = (x[keep] for x in (i, j, dist, sig, noisy, q))
+            bad = malicious[r, j]
+            p_rep = np.where(bad[:, None], spoof_pos[j], broadcast_pos[r, j])
+            c_rep = broadcast_cov[r, j].copy()
+            if spoof_cov is not None:
+                c_rep[bad] = spoof_cov[j[bad]]
+            recv.append(r * n + i)
+            send.append(j)
+            rng_m.append(noisy)
+            sig_m.append(sig)
+            q_m.append(q)
+            run_of.append(np.full(i.shape, r))
+            rep_pos.append(p_rep)
+            rep_cov.append(c_rep)
+            mal_m.append(bad & (spoof_cov is None))  # senders that report no covariance
+            if messages is not None:
+                for k in range(i.size):
+                    messages.append({
+                        "run": run_offset + r, "epoch": t, "uav": int(i[k]),
+                        "neighbour": int(j[k]), "malicious": bool(bad[k]),
+                        "true_range_m": float(dist[k]), "range_m": float(noisy[k]),
+                        "range_sigma_m": float(sig[k]), "quality": float(q[k]),
+                        "reported_x": p_rep[k, 0], "reported_y": p_rep[k, 1],
+                        "reported_z": p_rep[k, 2], "truth_x": pos[r, j[k], 0],
+                        "truth_y": pos[r, j[k], 1], "truth_z": pos[r, j[k], 2],
+                    })
+        recv = np.concatenate(recv)
+        send = np.concatenate(send)
+        rng_m = np.concatenate(rng_m)
+        sig_m = np.concatenate(sig_m)
+        q_m = np.concatenate(q_m)
+        rep_pos = np.concatenate(rep_pos)
+        rep_cov = np.concatenate(rep_cov)
+        no_cov = np.concatenate(mal_m)
+        counts = np.bincount(recv, minlength=b)
+        width = max(1, int(counts.max()) if counts.size else 1)
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(recv.size) - start[recv]
         stamp = (t - 1) * dt
         now = t * dt
 
-        new_pos = broadcast_pos.copy()
-        new_cov = broadcast_cov.copy()
-        for i in range(n):
-            k = t * n + i
-            rows["run"][k], rows["seed"][k] = run_index, seed
-            rows["epoch"][k], rows["uav"][k] = t, i
-            rows["honest"][k], rows["cold"][k] = honest[i], cold[i]
-            rows["cohort"][k] = cohort[i]
-            rows["fix_available"][k] = not missing[i]
-            rows["truth_x"][k], rows["truth_y"][k], rows["truth_z"][k] = p_true[i]
-            if missing[i]:
-                fix = None
-                rows["local_x"][k] = rows["local_y"][k] = rows["local_z"][k] = math.nan
-                rows["local_err"][k] = math.nan
-            else:
-                baseline[i] = fix_pos[i]
-                rows["local_x"][k], rows["local_y"][k], rows["local_z"][k] = fix_pos[i]
-                rows["local_err"][k] = float(np.linalg.norm(fix_pos[i] - p_true[i]))
-                fix = fr.Prior(fix_pos[i], fix_cov[i],
-                               low_confidence=bool(cold_window and fx.cold_low_confidence))
-            rows["baseline_x"][k], rows["baseline_y"][k], rows["baseline_z"][k] = baseline[i]
-            rows["baseline_err"][k] = float(np.linalg.norm(baseline[i] - p_true[i]))
-            heard = [j for j in range(n) if j != i and dist[i, j] <= radius]
-            if malicious[i]:
-                rows["mode"][k] = ""
-                for name in ("refined_x", "refined_y", "refined_z", "refined_err",
-                             "refined_trace_m2", "n_used", "n_flagged", "n_flagged_malicious"):
-                    rows[name][k] = math.nan
-                rows["n_neighbours"][k] = len(heard)
-                continue
-            nbs = []
-            for j in heard:
-                if lk.model == "linear":
-                    q = max(0.0, 1.0 - dist[i, j] / radius)
-                else:
-                    rssi = (lk.rssi_1m_dbm - 10.0 * lk.path_loss_exponent
-                            * math.log10(max(dist[i, j], 0.1)) + lk.shadowing_db * shadow[i, j])
-                    window = prr.setdefault((i, j), fr.PrrWindow(lk.prr_window))
-                    arrived = rssi >= lk.sensitivity_dbm
-                    window.record(1, int(arrived))
-                    if not arrived:
-                        continue
-                    q = fr.link_quality(
-                        fr.rssi_quality(rssi, lk.rssi_floor_dbm, lk.rssi_ceiling_dbm),
-                        window.prr, lk.alpha)
-                if malicious[j]:
-                    pos = spoof_pos[j]
-                    cov = None if spoof_cov is None else spoof_cov[j]
-                else:
-                    pos, cov = broadcast_pos[j], broadcast_cov[j]
-                nbs.append(fr.Neighbour(j, pos, float(ranges[i, j]), float(sig[i, j]), q,
-                                        covariance=cov, stamp=stamp))
-                if messages is not None:
-                    messages.append({
-                        "epoch": t, "uav": i, "neighbour": j, "malicious": bool(malicious[j]),
-                        "true_range_m": float(dist[i, j]), "range_m": float(ranges[i, j]),
-                        "range_sigma_m": float(sig[i, j]), "quality": q,
-                        "reported_x": pos[0], "reported_y": pos[1], "reported_z": pos[2],
-                        "truth_x": p_true[j, 0], "truth_y": p_true[j, 1], "truth_z": p_true[j, 2],
-                    })
-            step = nodes[i].step(fix, nbs, now=now)
-            st = step.state
-            new_pos[i] = st.position
-            new_cov[i] = st.covariance
-            rows["mode"][k] = step.mode
-            rows["refined_x"][k], rows["refined_y"][k], rows["refined_z"][k] = st.position
-            rows["refined_err"][k] = float(np.linalg.norm(st.position - p_true[i]))
-            rows["refined_trace_m2"][k] = float(np.trace(st.covariance))
-            rows["n_neighbours"][k] = len(heard)
-            rows["n_used"][k] = len(st.used)
-            rows["n_flagged"][k] = len(step.flagged)
-            rows["n_flagged_malicious"][k] = sum(1 for j in step.flagged if malicious[j])
+        flat_fix_pos = fix_pos.reshape(b, 3)
+        flat_fix_cov = fix_cov.reshape(b, 3, 3)
+        flat_avail = available.reshape(b)
+        low = np.full(b, bool(cold_window and fx.cold_low_confidence))
+        if backend == "batch":
+            ids = np.full((b, width), -1, dtype=np.int64)
+            ids[recv, slot] = send
+            c_pos = np.zeros((b, width, 3))
+            c_pos[recv, slot] = rep_pos
+            c_rng = np.zeros((b, width))
+            c_rng[recv, slot] = rng_m
+            c_sig = np.ones((b, width))
+            c_sig[recv, slot] = sig_m
+            c_q = np.zeros((b, width))
+            c_q[recv, slot] = q_m
+            c_stamp = np.full((b, width), stamp)
+            # malicious rows have no candidates: they are "lonely" and cost nothing
+            step = swarm.step(flat_avail, flat_fix_pos, flat_fix_cov, low,
+                              Candidates(ids, c_pos, c_rng, c_sig, c_q, c_stamp), now=now)
+            ref_pos, ref_cov, mode = step.position, step.covariance, step.mode
+            n_used = step.n_used
+            flagged_ids = np.where(step.flagged, step.selected, -1)
+        else:
+            ref_pos = np.full((b, 3), np.nan)
+            ref_cov = np.full((b, 3, 3), np.nan)
+            mode = np.full(b, 3, dtype=np.int8)
+            n_used = np.zeros(b, dtype=np.int64)
+            flagged_ids = np.full((b, lk.max_neighbours), -1, dtype=np.int64)
+            bounds = np.concatenate([[0], np.cumsum(counts)])
+            for k in np.flatnonzero(flat_honest):
+                lo, hi = bounds[k], bounds[k + 1]
+                nbs = [fr.Neighbour(int(send[m]), rep_pos[m], float(rng_m[m]), float(sig_m[m]),
+                                    float(q_m[m]), covariance=None if no_cov[m] else rep_cov[m],
+                                    stamp=stamp) for m in range(lo, hi)]
+                fix = fr.Prior(flat_fix_pos[k], flat_fix_cov[k], low_confidence=bool(low[k])) \
+                    if flat_avail[k] else None
+                st = nodes[k].step(fix, nbs, now=now)
+                ref_pos[k] = st.state.position
+                ref_cov[k] = st.state.covariance
+                mode[k] = MODE_CODES[st.mode]
+                n_used[k] = len(st.state.used)
+                for slot_k, fid in enumerate(sorted(st.flagged)):
+                    flagged_ids[k, slot_k] = fid
+
+        ref_pos = ref_pos.reshape(r_count, n, 3)
+        ref_cov = ref_cov.reshape(r_count, n, 3, 3)
+        h = honest
+        new_pos = np.where(h[..., None], ref_pos, broadcast_pos)
+        new_cov = np.where(h[..., None, None], ref_cov, broadcast_cov)
+
+        o = {name: out[name][:, t] for name in out}
+        o["cold"][:] = cold
+        o["fix_available"][:] = available
+        o["mode"][:] = np.where(h, mode.reshape(r_count, n), 3)
+        for axis, c in enumerate("xyz"):
+            o[f"truth_{c}"][:] = pos[..., axis]
+            o[f"local_{c}"][:] = np.where(available, fix_pos[..., axis], np.nan)
+            o[f"baseline_{c}"][:] = baseline[..., axis]
+            o[f"refined_{c}"][:] = np.where(h, ref_pos[..., axis], np.nan)
+        o["local_err"][:] = np.where(available, np.linalg.norm(fix_pos - pos, axis=-1), np.nan)
+        o["baseline_err"][:] = np.linalg.norm(baseline - pos, axis=-1)
+        o["refined_err"][:] = np.where(h, np.linalg.norm(ref_pos - pos, axis=-1), np.nan)
+        o["refined_trace_m2"][:] = np.where(h, np.trace(ref_cov, axis1=-2, axis2=-1), np.nan)
+        o["n_neighbours"][:] = n_heard
+        flagged_valid = flagged_ids >= 0
+        run_idx = np.repeat(np.arange(r_count), n)
+        flagged_bad = flagged_valid & malicious[run_idx[:, None], np.maximum(flagged_ids, 0)]
+        o["n_used"][:] = np.where(h, n_used.reshape(r_count, n), np.nan)
+        o["n_flagged"][:] = np.where(h, flagged_valid.sum(1).reshape(r_count, n), np.nan)
+        o["n_flagged_malicious"][:] = np.where(h, flagged_bad.sum(1).reshape(r_count, n), np.nan)
         broadcast_pos, broadcast_cov = new_pos, new_cov
 
-    frame = pd.DataFrame(rows)
+    frame = pd.DataFrame({name: out[name].reshape(-1) for name in COLUMNS})
     for name in ("run", "seed", "epoch", "uav"):
         frame[name] = frame[name].astype(np.int64)
     for name in ("honest", "cold", "cohort", "fix_available"):
         frame[name] = frame[name].astype(bool)
-    frame["mode"] = frame["mode"].astype(str)
+    frame["mode"] = _MODE_NAMES[out["mode"].reshape(-1)].astype(str)
     return frame

@@ -1,0 +1,207 @@
+"""Many UAV nodes stepped together with array operations: ``UavNode``'s epoch (Algorithm 2,
+selection, Algorithm 3, Algorithm 1) for B UAVs at once, solved by the batched solver.
+
+The semantics are those of :class:`fg_refine.UavNode` (tests hold the two to 1e-8); only the
+representation differs. Neighbours arrive as padded candidate arrays, one row per UAV, with
+integer ids (-1 pads). Trust memory is kept per (row, neighbour id) pair in a sorted sparse
+store, so memory grows with the pairs that were ever checked, not with B^2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .batch import BatchProblems, solve_batch
+from .config import NodeConfig
+from .errors import FgRefineError
+
+__all__ = ["Candidates", "SwarmStep", "SwarmNodes", "MODE_CODES"]
+
+#: Integer codes of ``fg_refine.MODES`` used in array outputs.
+MODE_CODES = {"fix": 0, "low_confidence": 1, "loss": 2}
+
+
+@dataclass
+class Candidates:
+    """The messages heard by each of B UAVs, padded to C columns.
+
+    ids (B, C) int64, -1 for padding; position (B, C, 3) m; range (B, C) m; sigma (B, C) m;
+    quality (B, C) in [0, 1] (q_ij); stamp (B, C) s, NaN where unknown.
+    """
+
+    ids: np.ndarray
+    position: np.ndarray
+    range: np.ndarray
+    sigma: np.ndarray
+    quality: np.ndarray
+    stamp: np.ndarray
+
+
+@dataclass
+class SwarmStep:
+    """One epoch of B nodes. position (B, 3), covariance (B, 3, 3), mode (B,) codes of
+    MODE_CODES; selected (B, n) ids best link first (-1 pads), weight (B, n) omega, flagged
+    (B, n); n_used (B,) neighbours in the graph; iterations (B,), converged (B,)."""
+
+    position: np.ndarray
+    covariance: np.ndarray
+    mode: np.ndarray
+    selected: np.ndarray
+    weight: np.ndarray
+    flagged: np.ndarray
+    n_used: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+
+
+class _PairStore:
+    """Sparse map int64 key -> float, sorted keys, vectorised get and set."""
+
+    def __init__(self, default: float) -> None:
+        self.default = default
+        self.keys = np.empty(0, dtype=np.int64)
+        self.vals = np.empty(0, dtype=float)
+
+    def get(self, keys: np.ndarray) -> np.ndarray:
+        if self.keys.size == 0:
+            return np.full(keys.shape, self.default)
+        pos = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)
+        found = self.keys[pos] == keys
+        return np.where(found, self.vals[pos], self.default)
+
+    def set(self, keys: np.ndarray, vals: np.ndarray) -> None:
+        if self.keys.size:
+            pos = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)
+            found = self.keys[pos] == keys
+            self.vals[pos[found]] = vals[found]
+            keys, vals = keys[~found], vals[~found]
+        if keys.size:
+            all_keys = np.concatenate([self.keys, keys])
+            all_vals = np.concatenate([self.vals, vals])
+            order = np.argsort(all_keys, kind="stable")
+            self.keys, self.vals = all_keys[order], all_vals[order]
+
+    def __len__(self) -> int:
+        return int(self.keys.size)
+
+
+class SwarmNodes:
+    """B per-UAV nodes with one configuration, stepped together.
+
+    Parameters
+    ----------
+    config : NodeConfig shared by all nodes.
+    initial_position (B, 3), initial_covariance (B, 3, 3) : the states before the first epoch.
+    id_space : neighbour ids are integers in [0, id_space); trust keys are row * id_space + id.
+    """
+
+    def __init__(self, config: NodeConfig, initial_position: np.ndarray,
+                 initial_covariance: np.ndarray, id_space: int) -> None:
+        if not isinstance(config, NodeConfig):
+            raise FgRefineError(f"config must be a NodeConfig, got {config!r}")
+        self.config = config
+        self.position = np.array(initial_position, dtype=float)
+        self.covariance = np.array(initial_covariance, dtype=float)
+        b = self.position.shape[0]
+        if self.position.shape != (b, 3) or self.covariance.shape != (b, 3, 3):
+            raise FgRefineError("initial_position must be (B, 3) and initial_covariance "
+                                f"(B, 3, 3), got {self.position.shape} and "
+                                f"{self.covariance.shape}")
+        self.id_space = int(id_space)
+        self.trust = _PairStore(config.trust.initial)
+
+    def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence):
+        """Algorithm 2 for all rows: prior mean (B, 3), covariance (B, 3, 3), mode codes (B,)."""
+        cfg = self.config
+        trace = np.trace(fix_covariance, axis1=1, axis2=2)
+        low = fix_available & (fix_low_confidence | (trace > cfg.sigma_max_m2))
+        loss = ~fix_available
+        mode = np.where(loss, MODE_CODES["loss"], np.where(low, MODE_CODES["low_confidence"],
+                                                           MODE_CODES["fix"]))
+        pos = np.where(loss[:, None], self.position, fix_position)
+        scale = np.where(loss, cfg.gamma_loss, np.where(low, cfg.gamma_boot, 1.0))
+        base = np.where(loss[:, None, None], self.covariance, fix_covariance)
+        return pos, base * scale[:, None, None], mode
+
+    def step(self, fix_available: np.ndarray, fix_position: np.ndarray,
+             fix_covariance: np.ndarray, fix_low_confidence: np.ndarray, cand: Candidates,
+             now: float | None = None) -> SwarmStep:
+        """One epoch for every row; see ``UavNode.step``. Rows without a fix ignore their
+        ``fix_*`` entries."""
+        cfg = self.config
+        b = self.position.shape[0]
+        fix_available = np.asarray(fix_available, dtype=bool)
+        prior_pos, prior_cov, mode = self.bootstrap(fix_available, fix_position, fix_covariance,
+                                                    np.asarray(fix_low_confidence, dtype=bool))
+
+        # Selection: fresh, good enough, the best n by quality (ties by id).
+        valid = cand.ids >= 0
+        if now is not None:
+            stale = np.isfinite(cand.stamp) & (now - cand.stamp > cfg.max_age_s)
+            valid &= ~stale
+        valid &= cand.quality >= cfg.min_quality
+        neg_q = np.where(valid, -cand.quality, np.inf)
+        order = np.lexsort((np.where(valid, cand.ids, np.iinfo(np.int64).max), neg_q), axis=-1)
+        n = min(cfg.max_neighbours, cand.ids.shape[1])
+        take = order[:, :n]
+        rows = np.arange(b)[:, None]
+        sel_valid = valid[rows, take]
+        sel_ids = np.where(sel_valid, cand.ids[rows, take], -1)
+        sel_pos = cand.position[rows, take]
+        sel_range = cand.range[rows, take]
+        sel_sigma = cand.sigma[rows, take]
+        sel_q = cand.quality[rows, take]
+        has_nb = sel_valid.any(axis=1)
+
+        # Trust (Algorithm 3) against the fix, else the previous refined position.
+        ref = np.where(fix_available[:, None], fix_position, self.position)
+        diff = ref[:, None, :] - sel_pos
+        dist = np.sqrt(np.einsum("bkd,bkd->bk", diff, diff))
+        eps = np.abs(dist - sel_range) / np.where(sel_valid, sel_sigma, 1.0)
+        tc = cfg.trust
+        if tc.enabled:
+            score = np.exp(-eps * eps / (2.0 * tc.lam * tc.lam))
+            keys = (rows * self.id_space + sel_ids)[sel_valid]
+            sbar = np.ones(sel_ids.shape)
+            sbar[sel_valid] = tc.eta * self.trust.get(keys) + (1.0 - tc.eta) * score[sel_valid]
+            self.trust.set(keys, sbar[sel_valid])
+            flagged = sel_valid & (sbar < tc.s_min)
+            weight = np.where(flagged, 0.0, sel_q * sbar)
+        else:
+            flagged = np.zeros(sel_ids.shape, dtype=bool)
+            weight = sel_q.copy()
+        weight = np.where(sel_valid, weight, 0.0)
+
+        # Refinement (Algorithm 1) of the rows that kept a neighbour.
+        position = np.empty((b, 3))
+        covariance = np.empty((b, 3, 3))
+        iterations = np.zeros(b, dtype=np.int64)
+        converged = np.ones(b, dtype=bool)
+        n_used = np.zeros(b, dtype=np.int64)
+        solve = np.flatnonzero(has_nb)
+        if solve.size:
+            res = solve_batch(BatchProblems(prior_pos[solve], prior_cov[solve], sel_pos[solve],
+                                            sel_range[solve], np.where(sel_valid, sel_sigma,
+                                                                       1.0)[solve],
+                                            weight[solve]), cfg.refine)
+            position[solve] = res.position
+            covariance[solve] = res.covariance
+            iterations[solve] = res.iterations
+            converged[solve] = res.converged
+            n_used[solve] = res.used.sum(axis=1)
+        lonely = np.flatnonzero(~has_nb)
+        if lonely.size:
+            if cfg.no_neighbour_rule == "fix_or_previous":
+                fa = fix_available[lonely]
+                position[lonely] = np.where(fa[:, None], fix_position[lonely],
+                                            self.position[lonely])
+                covariance[lonely] = np.where(fa[:, None, None], fix_covariance[lonely],
+                                              self.covariance[lonely])
+            else:
+                position[lonely] = prior_pos[lonely]
+                covariance[lonely] = prior_cov[lonely]
+        self.position, self.covariance = position, covariance
+        return SwarmStep(position.copy(), covariance.copy(), mode, sel_ids, weight, flagged,
+                         n_used, iterations, converged)
