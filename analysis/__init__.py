@@ -4,6 +4,7 @@ from .experiments import (
     DEFAULT_FRACTIONS,
     ColdStartResult,
     EnsembleResult,
+    RunOptions,
     SweepResult,
     cold_start,
     cold_start_scenario,
@@ -16,6 +17,7 @@ from .experiments import (
 __all__ = [
     "DEFAULT_FRACTIONS",
     "ColdStartResult",
+    "RunOptions",
     "EnsembleResult",
     "SweepResult",
     "cold_start",

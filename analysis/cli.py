@@ -8,6 +8,7 @@ output directory print one line and exit with status 2.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,6 +20,7 @@ from fg_refine import FgRefineError
 
 from . import experiments as ex
 from . import figures as fg
+from .executors import DEFAULT_CHUNK_RUNS, EXECUTORS, Runner
 from .io import OutputError, prepare_out_dir, save_figure, write_csv
 from .progress import ProgressBar
 from .reproduce import paper_comparison, spread_table
@@ -88,6 +90,18 @@ def build_parser() -> argparse.ArgumentParser:
     many = _Parser(add_help=False)
     many.add_argument("--runs", type=_positive_int, default=100, help="runs (default 100)")
     many.add_argument("--seed", type=_seed, default=0, help="master seed (default 0)")
+    many.add_argument("--backend", choices=sim.BACKENDS, default="batch",
+                      help="estimator: batch (vectorised, default) or gtsam (one graph per UAV)")
+    many.add_argument("--executor", choices=EXECUTORS, default="serial",
+                      help="serial (default), process (local pool) or dask")
+    many.add_argument("--jobs", type=_positive_int, default=None,
+                      help="workers for process/dask (default: the number of CPUs)")
+    many.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                      help="Dask scheduler address (default: start a LocalCluster)")
+    many.add_argument("--chunk-runs", type=_positive_int, default=DEFAULT_CHUNK_RUNS,
+                      help=f"runs per chunk of work (default {DEFAULT_CHUNK_RUNS})")
+    many.add_argument("--resume", action="store_true",
+                      help="reuse the finished chunks in --out/.chunks instead of starting afresh")
 
     p = sub.add_parser("run", parents=[common], help="one run: epochs.csv and the snapshot figure")
     p.add_argument("--seed", type=_seed, default=PAPER_SNAPSHOT_SEED,
@@ -123,6 +137,19 @@ def _scenario(args, preset_default: str | None = None) -> sim.Scenario:
     if preset:
         scenario = scenario.with_(refine={"preset": preset})
     return scenario
+
+
+def _options(args, out: Path, runner: Runner | None = None) -> ex.RunOptions:
+    jobs = args.jobs or (os.cpu_count() or 1)
+    return ex.RunOptions(backend=args.backend, executor=args.executor, jobs=jobs,
+                         scheduler=args.scheduler, chunk_runs=args.chunk_runs,
+                         cache_dir=out / ".chunks", resume=args.resume, runner=runner)
+
+
+def _runner(args) -> Runner:
+    if args.scheduler and args.executor != "dask":
+        raise UsageError("fg-refine: --scheduler needs --executor dask")
+    return Runner(args.executor, args.jobs or (os.cpu_count() or 1), args.scheduler)
 
 
 def _progress(args, label: str):
@@ -166,18 +193,26 @@ def _write_sweep(args, out: Path, result: ex.SweepResult) -> list[Path]:
 
 
 def cmd_ensemble(args, out: Path) -> list[Path]:
-    result = ex.ensemble(_scenario(args), args.runs, args.seed, _progress(args, "ensemble"))
+    scenario = _scenario(args)
+    with _runner(args) as runner:
+        result = ex.ensemble(scenario, args.runs, args.seed, _progress(args, "ensemble"),
+                             _options(args, out, runner))
     return _write_ensemble(args, out, result)
 
 
 def cmd_cold_start(args, out: Path) -> list[Path]:
-    result = ex.cold_start(_scenario(args), args.runs, args.seed, _progress(args, "cold-start"))
+    scenario = _scenario(args)
+    with _runner(args) as runner:
+        result = ex.cold_start(scenario, args.runs, args.seed, _progress(args, "cold-start"),
+                               options=_options(args, out, runner))
     return _write_cold(args, out, result)
 
 
 def cmd_malicious(args, out: Path) -> list[Path]:
-    result = ex.malicious_sweep(_scenario(args), args.runs, args.seed, args.fractions,
-                                _progress(args, "malicious"))
+    scenario = _scenario(args)
+    with _runner(args) as runner:
+        result = ex.malicious_sweep(scenario, args.runs, args.seed, args.fractions,
+                                    _progress(args, "malicious"), _options(args, out, runner))
     return _write_sweep(args, out, result)
 
 
@@ -187,12 +222,15 @@ def cmd_reproduce(args, out: Path) -> list[Path]:
     written = [write_csv(rows, out / "epochs.csv"),
                save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
                            args.format)]
-    ens = ex.ensemble(scenario, args.runs, args.seed, _progress(args, "ensemble"))
+    with _runner(args) as runner:
+        options = _options(args, out, runner)
+        ens = ex.ensemble(scenario, args.runs, args.seed, _progress(args, "ensemble"), options)
+        cold = ex.cold_start(scenario, args.runs, args.seed, _progress(args, "cold-start"),
+                             options=options)
+        sweep = ex.malicious_sweep(scenario, args.runs, args.seed, ex.DEFAULT_FRACTIONS,
+                                   _progress(args, "malicious"), options)
     written += _write_ensemble(args, out, ens)
-    cold = ex.cold_start(scenario, args.runs, args.seed, _progress(args, "cold-start"))
     written += _write_cold(args, out, cold)
-    sweep = ex.malicious_sweep(scenario, args.runs, args.seed, ex.DEFAULT_FRACTIONS,
-                               _progress(args, "malicious"))
     written += _write_sweep(args, out, sweep)
     comparison = paper_comparison(ens, cold, sweep)
     written.append(write_csv(comparison, out / "paper_comparison.csv"))

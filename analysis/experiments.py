@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -16,8 +17,10 @@ import pandas as pd
 import sim
 
 from . import metrics as m
+from .executors import DEFAULT_CHUNK_RUNS, ChunkStore, Runner, make_tasks, run_tasks
 
 __all__ = [
+    "RunOptions",
     "run_seeds",
     "run_many",
     "cold_start_scenario",
@@ -36,6 +39,52 @@ Progress = Callable[[int, int], None] | None
 DEFAULT_FRACTIONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 
 
+@dataclass(frozen=True)
+class RunOptions:
+    """How an experiment's runs are computed (none of it changes the numbers).
+
+    backend : ``batch`` (vectorised, the default) or ``gtsam`` (one GTSAM graph per UAV).
+    executor, jobs, scheduler : ``serial``, ``process`` (a spawn pool of ``jobs`` workers) or
+        ``dask`` (``scheduler`` address, or a LocalCluster of ``jobs`` workers).
+    chunk_runs : runs per chunk of work.
+    cache_dir : persist every finished chunk there (None: keep nothing); ``resume`` reuses the
+        chunks found there instead of starting afresh.
+    runner : an open :class:`Runner` to use instead of opening one per experiment.
+    """
+
+    backend: str = "batch"
+    executor: str = "serial"
+    jobs: int = 1
+    scheduler: str | None = None
+    chunk_runs: int = DEFAULT_CHUNK_RUNS
+    cache_dir: Path | None = None
+    resume: bool = False
+    runner: Runner | None = None
+
+    def store(self, name: str) -> ChunkStore | None:
+        if self.cache_dir is None:
+            return None
+        return ChunkStore(Path(self.cache_dir) / name, resume=self.resume)
+
+
+def _compute(name: str, parts: list[tuple[str, sim.Scenario]], seeds: list[int], reducer: str,
+             options: RunOptions | None, progress: Progress) -> dict[str, pd.DataFrame]:
+    """Run every (tag, scenario) part over ``seeds``; return the reduced table of each part."""
+    options = options or RunOptions()
+    tasks = []
+    for tag, scenario in parts:
+        tasks += make_tasks(tag, scenario, seeds, options.backend, reducer, options.chunk_runs)
+    if options.runner is not None:
+        results = options.runner.run(tasks, options.store(name), progress)
+    else:
+        results = run_tasks(tasks, options.executor, options.jobs, options.scheduler,
+                            options.store(name), progress)
+    out: dict[str, list[pd.DataFrame]] = {}
+    for task, res in zip(tasks, results, strict=True):
+        out.setdefault(task.tag, []).append(res)
+    return {tag: pd.concat(frames, ignore_index=True) for tag, frames in out.items()}
+
+
 def run_seeds(master_seed: int, runs: int) -> list[int]:
     """The seed of each run: word 0 of SeedSequence((master_seed, r)), independent of ``runs``."""
     if isinstance(master_seed, bool) or not isinstance(master_seed, int | np.integer) \
@@ -48,15 +97,10 @@ def run_seeds(master_seed: int, runs: int) -> list[int]:
 
 
 def run_many(scenario: sim.Scenario, seeds: Sequence[int], progress: Progress = None,
-             offset: int = 0, total: int | None = None) -> pd.DataFrame:
-    """Concatenated tidy rows of ``sim.run(scenario, seeds[r], run_index=r)``."""
-    total = len(seeds) if total is None else total
-    frames = []
-    for r, seed in enumerate(seeds):
-        frames.append(sim.run(scenario, seed, run_index=r))
-        if progress is not None:
-            progress(offset + r + 1, total)
-    return pd.concat(frames, ignore_index=True)
+             options: RunOptions | None = None) -> pd.DataFrame:
+    """The tidy rows of runs 0, 1, ... with ``seeds`` (all of them, concatenated)."""
+    return _compute("rows", [("rows", scenario)], list(seeds), "rows", options,
+                    progress)["rows"]
 
 
 def _base(scenario: sim.Scenario | None) -> sim.Scenario:
@@ -73,24 +117,22 @@ def _base(scenario: sim.Scenario | None) -> sim.Scenario:
 class EnsembleResult:
     """``epochs``: per epoch mean / P10 / P90 over runs of the honest mean error, local and refined
     (``ensemble_epochs.csv``). ``runs``: per run and epoch those honest means
-    (``ensemble_runs.csv``). ``rows``: the tidy rows of every run."""
+    (``ensemble_runs.csv``)."""
 
     epochs: pd.DataFrame
     runs: pd.DataFrame
-    rows: pd.DataFrame
 
 
 def ensemble(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
-             progress: Progress = None) -> EnsembleResult:
+             progress: Progress = None, options: RunOptions | None = None) -> EnsembleResult:
     """Experiment 1: the scenario as given (published: 20 % spoofers), ``runs`` runs."""
     scenario = _base(scenario)
     seeds = run_seeds(seed, runs)
-    rows = run_many(scenario, seeds, progress)
-    per_run = m.honest_epoch_means(rows)
+    per_run = _compute("ensemble", [("ensemble", scenario)], seeds, "ensemble", options,
+                       progress)["ensemble"]
     per_run.insert(1, "seed", [seeds[r] for r in per_run["run"]])
     epochs = m.per_epoch_band(per_run, {"local_err": "local", "refined_err": "refined"})
-    return EnsembleResult(epochs, per_run[["run", "seed", "epoch", "local_err", "refined_err"]],
-                          rows)
+    return EnsembleResult(epochs, per_run[["run", "seed", "epoch", "local_err", "refined_err"]])
 
 
 # --- experiment 2: cold-start cohort ------------------------------------------------------------
@@ -115,17 +157,17 @@ SUMMARY_ROWS = ("cold_mean", "cold_p10", "cold_p90", "post_mean", "post_p10", "p
 class ColdStartResult:
     """``summary``: metric, baseline, refined (``cold_start_summary.csv``). ``epochs``: per epoch
     mean / P10 / P90 over runs of the cohort's mean error. ``runs``: per run the window means and
-    recovery epochs. ``rows``: the tidy rows."""
+    recovery epochs."""
 
     summary: pd.DataFrame
     epochs: pd.DataFrame
     runs: pd.DataFrame
-    rows: pd.DataFrame
 
 
 def cold_start(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
                progress: Progress = None, cohort_size: int = 4, cold_epochs: int = 10,
-               recovery_threshold_m: float = 5.0, recovery_hold: int = 3) -> ColdStartResult:
+               recovery_threshold_m: float = 5.0, recovery_hold: int = 3,
+               options: RunOptions | None = None) -> ColdStartResult:
     """Experiment 2: the cohort of ``cohort_size`` UAVs without fixes in epochs 0..cold_epochs-1.
 
     Windows: cold = epochs 0..cold_epochs-1, post = cold_epochs..last. Recovery: the first epoch
@@ -133,8 +175,8 @@ def cold_start(scenario: sim.Scenario | None = None, runs: int = 100, seed: int 
     """
     scenario = cold_start_scenario(scenario, cohort_size, cold_epochs)
     seeds = run_seeds(seed, runs)
-    rows = run_many(scenario, seeds, progress)
-    per_epoch = m.cohort_epoch_means(rows)
+    per_epoch = _compute("cold_start", [("cohort", scenario)], seeds, "cohort", options,
+                         progress)["cohort"]
     last = int(per_epoch["epoch"].max())
     cols = ("baseline_err", "refined_err")
     cold = m.window_means(per_epoch, 0, cold_epochs - 1, cols)
@@ -179,7 +221,7 @@ def cold_start(scenario: sim.Scenario | None = None, runs: int = 100, seed: int 
     summary = pd.DataFrame([(k, *values[k]) for k in SUMMARY_ROWS],
                            columns=["metric", "baseline", "refined"])
     epochs = m.per_epoch_band(per_epoch, {"baseline_err": "baseline", "refined_err": "refined"})
-    return ColdStartResult(summary, epochs, per_run, rows)
+    return ColdStartResult(summary, epochs, per_run)
 
 
 # --- experiment 3: malicious sweep (Fig. 4) -----------------------------------------------------
@@ -209,22 +251,21 @@ def _fractions(fractions: Sequence[float]) -> list[float]:
 
 def malicious_sweep(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
                     fractions: Sequence[float] = DEFAULT_FRACTIONS,
-                    progress: Progress = None) -> SweepResult:
+                    progress: Progress = None, options: RunOptions | None = None) -> SweepResult:
     """Experiment 3: each fraction, each run seed twice (trust, no trust); metric: final-epoch
     mean honest refined error."""
     scenario = _base(scenario)
     fracs = _fractions(fractions)
     seeds = run_seeds(seed, runs)
-    total = len(fracs) * len(ARMS) * len(seeds)
-    done = 0
+    parts = [(f"{f!r}/{arm}", scenario.with_(adversary={"fraction": f},
+                                             refine={"trust": arm == "trust"}))
+             for f in fracs for arm in ARMS]
+    finals = _compute("malicious", parts, seeds, "final", options, progress)
     records = []
     for f in fracs:
         for arm in ARMS:
-            sc = scenario.with_(adversary={"fraction": f}, refine={"trust": arm == "trust"})
-            rows = run_many(sc, seeds, progress, offset=done, total=total)
-            done += len(seeds)
-            final = m.final_epoch_errors(rows)
-            for r, err in final.items():
+            final = finals[f"{f!r}/{arm}"]
+            for r, err in zip(final["run"], final["final_err"], strict=True):
                 records.append((f, arm, int(r), seeds[int(r)], float(err)))
     per_run = pd.DataFrame(records, columns=["fraction", "arm", "run", "seed", "final_err"])
     table = []

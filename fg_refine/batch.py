@@ -175,7 +175,9 @@ class _Linearisation:
     """The x-block normal equations and the cost of a subset of problems at given points."""
 
     def __init__(self, pb: BatchProblems, info: np.ndarray, config: RefineConfig) -> None:
-        self.pb = pb
+        self.positions = pb.positions
+        self.ranges = pb.ranges
+        self.prior_position = pb.prior_position
         self.info = info
         self.config = config
         active = pb.weights > 0.0
@@ -183,35 +185,61 @@ class _Linearisation:
         safe_w = np.where(active, pb.weights, 1.0)
         self.s = pb.sigmas / np.sqrt(safe_w)          # sigma_d / sqrt(omega)
         self.near_sq = config.coincident_tol_m ** 2
+        self.size = info.shape[0]
+
+    def take(self, idx: np.ndarray | None, *names: str):
+        """Rows idx (None: all) of the named arrays, without copying when all are wanted."""
+        if idx is None or idx.size == self.size:
+            return [getattr(self, name) for name in names]
+        return [getattr(self, name)[idx] for name in names]
 
     def normal(self, idx: np.ndarray, p: np.ndarray):
-        """H (m, 3, 3) and g (m, 3) for problems idx at points p (m, 3)."""
-        pb = self.pb
-        diff = p[:, None, :] - pb.positions[idx]
-        dist_sq = np.einsum("mkd,mkd->mk", diff, diff)
+        """H (m, 3, 3) and g (m, 3) for problems idx (None: all) at points p (m, 3)."""
+        nb, active, s, ranges, info, prior = self.take(
+            idx, "positions", "active", "s", "ranges", "info", "prior_position")
+        dx = p[:, 0:1] - nb[:, :, 0]
+        dy = p[:, 1:2] - nb[:, :, 1]
+        dz = p[:, 2:3] - nb[:, :, 2]
+        dist_sq = dx * dx + dy * dy + dz * dz
         dist = np.sqrt(dist_sq)
-        use = self.active[idx] & (dist_sq >= self.near_sq)
-        s = self.s[idx]
-        e = (dist - pb.ranges[idx]) / s
+        use = active & (dist_sq >= self.near_sq)
+        e = (dist - ranges) / s
         w, _ = _kernel(e, self.config)
         w = np.where(use, w, 0.0)
-        u = diff / np.where(use, dist, 1.0)[:, :, None]
+        inv = 1.0 / np.where(use, dist, 1.0)
+        ux, uy, uz = dx * inv, dy * inv, dz * inv
         coef = w / (s * s)
-        info = self.info[idx]
-        h = info + np.einsum("mk,mki,mkj->mij", coef, u, u)
-        g = np.einsum("mij,mj->mi", info, p - pb.prior_position[idx])
-        g += np.einsum("mk,mki->mi", w * e / s, u)
+        cx, cy, cz = coef * ux, coef * uy, coef * uz
+        h = info.copy()
+        h[:, 0, 0] += (cx * ux).sum(axis=1)
+        h[:, 1, 1] += (cy * uy).sum(axis=1)
+        h[:, 2, 2] += (cz * uz).sum(axis=1)
+        xy = (cx * uy).sum(axis=1)
+        xz = (cx * uz).sum(axis=1)
+        yz = (cy * uz).sum(axis=1)
+        h[:, 0, 1] += xy
+        h[:, 1, 0] += xy
+        h[:, 0, 2] += xz
+        h[:, 2, 0] += xz
+        h[:, 1, 2] += yz
+        h[:, 2, 1] += yz
+        dp = p - prior
+        g = np.einsum("mij,mj->mi", info, dp)
+        ge = w * e / s
+        g[:, 0] += (ge * ux).sum(axis=1)
+        g[:, 1] += (ge * uy).sum(axis=1)
+        g[:, 2] += (ge * uz).sum(axis=1)
         return h, g
 
-    def cost(self, idx: np.ndarray, p: np.ndarray) -> np.ndarray:
-        pb = self.pb
-        dp = p - pb.prior_position[idx]
-        prior = 0.5 * np.einsum("mi,mij,mj->m", dp, self.info[idx], dp)
-        diff = p[:, None, :] - pb.positions[idx]
+    def cost(self, idx: np.ndarray | None, p: np.ndarray) -> np.ndarray:
+        nb, active, s, ranges, info, prior = self.take(
+            idx, "positions", "active", "s", "ranges", "info", "prior_position")
+        dp = p - prior
+        prior_cost = 0.5 * np.einsum("mi,mij,mj->m", dp, info, dp)
+        diff = p[:, None, :] - nb
         dist = np.sqrt(np.einsum("mkd,mkd->mk", diff, diff))
-        e = (dist - pb.ranges[idx]) / self.s[idx]
-        _, loss = _kernel(e, self.config)
-        return prior + np.where(self.active[idx], loss, 0.0).sum(axis=1)
+        _, loss = _kernel((dist - ranges) / s, self.config)
+        return prior_cost + np.where(active, loss, 0.0).sum(axis=1)
 
 
 def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> BatchResult:
@@ -226,7 +254,6 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
     cov_in = pb.prior_covariance + config.prior_jitter_m2 * eye
     info = np.linalg.inv(cov_in)
     info = 0.5 * (info + np.swapaxes(info, 1, 2))
-    lin = _Linearisation(pb, info, config)
     damping = config.damping
 
     position = pb.prior_position.astype(float, copy=True)
@@ -234,17 +261,24 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
     iterations = np.zeros(b, dtype=np.int64)
     converged = np.ones(b, dtype=bool)
     cost = np.zeros(b)
-    used = lin.active.copy()
 
-    has_factor = lin.active.any(axis=1)
-    solve_idx = np.arange(b) if config.covariance_rule == "damped" else np.flatnonzero(has_factor)
+    used = pb.weights > 0.0
+    solve_idx = np.arange(b) if config.covariance_rule == "damped" else \
+        np.flatnonzero(used.any(axis=1))
     if solve_idx.size == 0:
         return BatchResult(position, covariance, iterations, converged, cost, used)
+    if solve_idx.size < b:
+        sub = BatchProblems(pb.prior_position[solve_idx], pb.prior_covariance[solve_idx],
+                            pb.positions[solve_idx], pb.ranges[solve_idx],
+                            pb.sigmas[solve_idx], pb.weights[solve_idx])
+        lin = _Linearisation(sub, info[solve_idx], config)
+    else:
+        lin = _Linearisation(pb, info, config)
 
     p = position[solve_idx].copy()
     m = solve_idx.size
     line_search = config.line_search
-    cur_cost = lin.cost(solve_idx, p) if (config.keep_best or line_search) else np.full(m, np.inf)
+    cur_cost = lin.cost(None, p) if (config.keep_best or line_search) else np.full(m, np.inf)
     best_p = p.copy()
     best_cost = cur_cost.copy()
     last_h = np.full((m, 3, 3), np.nan)
@@ -258,7 +292,7 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
         if run.size == 0:
             break
         iters[run] += 1
-        h, g = lin.normal(solve_idx[run], p[run])
+        h, g = lin.normal(run, p[run])
         ok, chol = _cholesky(h, damping)
         delta = _chol_solve(chol, -g)
         ok &= np.isfinite(delta).all(axis=1)
@@ -274,7 +308,7 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
             # Backtracking, as graph.solve: halve until the cost does not increase.
             rows = np.flatnonzero(big)
             limit = cur_cost[run[rows]] * (1.0 + COST_RTOL)
-            c = lin.cost(solve_idx[run[rows]], new_p[rows])
+            c = lin.cost(run[rows], new_p[rows])
             for _ in range(MAX_HALVINGS):
                 worse = ~(c <= limit)
                 if not worse.any():
@@ -282,7 +316,7 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
                 w_rows = rows[worse]
                 delta[w_rows] *= 0.5
                 new_p[w_rows] = p[run[w_rows]] + delta[w_rows]
-                c[worse] = lin.cost(solve_idx[run[w_rows]], new_p[w_rows])
+                c[worse] = lin.cost(run[w_rows], new_p[w_rows])
             failed = ~(c <= limit)
             done[run[rows[failed]]] = True  # no descent: stop where it is
             cur_cost[run[rows[~failed]]] = c[~failed]
@@ -293,7 +327,7 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
         if config.keep_best and run.size:
             fresh = ~big if line_search else np.ones(run.size, dtype=bool)
             if fresh.any():
-                cur_cost[run[fresh]] = lin.cost(solve_idx[run[fresh]], p[run[fresh]])
+                cur_cost[run[fresh]] = lin.cost(run[fresh], p[run[fresh]])
             c = cur_cost[run]
             better = c < best_cost[run]
             best_p[run[better]] = p[run[better]]
@@ -306,15 +340,15 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
     if config.covariance_rule == "damped":
         missing = np.flatnonzero(~have_h)
         if missing.size:
-            last_h[missing] = lin.normal(solve_idx[missing], final[missing])[0]
+            last_h[missing] = lin.normal(missing, final[missing])[0]
         cov = _inverse(last_h, damping)
     else:
-        cov = _inverse(lin.normal(solve_idx, final)[0], 0.0)
+        cov = _inverse(lin.normal(None, final)[0], 0.0)
     position[solve_idx] = final
     covariance[solve_idx] = cov
     iterations[solve_idx] = iters
     converged[solve_idx] = conv
-    cost[solve_idx] = lin.cost(solve_idx, final)
+    cost[solve_idx] = lin.cost(None, final)
     return BatchResult(position, covariance, iterations, converged, cost, used)
 
 

@@ -24,7 +24,7 @@ from fg_refine.swarm import MODE_CODES, Candidates, SwarmNodes
 
 from .adversary import make_attack
 from .scenario import Scenario
-from .world import RunDraws, links_within, range_sigma, reflect
+from .world import DENSE_DISCOVERY_MAX, RunDraws, links_within, range_sigma, reflect
 
 __all__ = ["run", "run_many_lockstep", "COLUMNS", "BACKENDS", "node_config"]
 
@@ -121,6 +121,19 @@ class _Links:
         return q, arrived
 
 
+def _pairs(pos: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(run, i, j) of every ordered in-range pair of every run, sorted by (run, i, j)."""
+    r_count, n, _ = pos.shape
+    if n <= DENSE_DISCOVERY_MAX:
+        diff = pos[:, :, None, :] - pos[:, None, :, :]
+        near = np.einsum("rijk,rijk->rij", diff, diff) <= radius_m * radius_m
+        near[:, np.arange(n), np.arange(n)] = False
+        return np.nonzero(near)
+    parts = [links_within(pos[r], radius_m) for r in range(r_count)]
+    run_of = np.concatenate([np.full(p[0].shape, r) for r, p in enumerate(parts)])
+    return run_of, np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
 def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int = 0,
                       messages: list | None = None, backend: str = "batch") -> pd.DataFrame:
     """Simulate ``len(seeds)`` runs of one scenario stepped together; run r uses ``seeds[r]``
@@ -189,53 +202,54 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         cold = cold_window | (cohort & (t < fx.cohort_epochs))
         baseline = np.where(available[..., None], fix_pos, baseline)
 
-        # Messages: every ordered in-range pair, per run, in (i, j) order.
-        recv, send, rng_m, sig_m, q_m, run_of, rep_pos, rep_cov, mal_m = ([] for _ in range(9))
-        n_heard = np.zeros((r_count, n))
+        # Messages: every ordered in-range pair, per run, in (run, i, j) order.
+        run_of, i, j = _pairs(pos, lk.radius_m)
+        diff = pos[run_of, i] - pos[run_of, j]
+        dist = np.sqrt(np.einsum("pk,pk->p", diff, diff))
+        sig = range_sigma(dist, scenario)
+        per_run = np.bincount(run_of, minlength=r_count)
+        noise = np.concatenate([d.rng["ranging"].normal(0.0, 1.0, per_run[r])
+                                for r, d in enumerate(draws)])
+        noisy = np.maximum(dist + noise * sig, 0.0)
+        spoof_pos = np.empty((r_count, n, 3))
+        spoof_cov = None
         for r, d in enumerate(draws):
-            i, j = links_within(pos[r], lk.radius_m)
-            diff = pos[r, i] - pos[r, j]
-            dist = np.sqrt(np.einsum("pk,pk->p", diff, diff))
-            sig = range_sigma(dist, scenario)
-            noisy = np.maximum(dist + d.rng["ranging"].normal(0.0, 1.0, dist.shape) * sig, 0.0)
-            spoof_pos, spoof_cov = attack.broadcast(pos[r], malicious[r], d.rng["adversary_noise"])
-            n_heard[r] = np.bincount(i, minlength=n)
-            q, arrived = links[r].quality(i, j, dist, d.rng["links"])
-            keep = arrived & honest[r, i]
-            i, j, dist, sig, noisy, q = (x[keep] for x in (i, j, dist, sig, noisy, q))
-            bad = malicious[r, j]
-            p_rep = np.where(bad[:, None], spoof_pos[j], broadcast_pos[r, j])
-            c_rep = broadcast_cov[r, j].copy()
-            if spoof_cov is not None:
-                c_rep[bad] = spoof_cov[j[bad]]
-            recv.append(r * n + i)
-            send.append(j)
-            rng_m.append(noisy)
-            sig_m.append(sig)
-            q_m.append(q)
-            run_of.append(np.full(i.shape, r))
-            rep_pos.append(p_rep)
-            rep_cov.append(c_rep)
-            mal_m.append(bad & (spoof_cov is None))  # senders that report no covariance
-            if messages is not None:
-                for k in range(i.size):
-                    messages.append({
-                        "run": run_offset + r, "epoch": t, "uav": int(i[k]),
-                        "neighbour": int(j[k]), "malicious": bool(bad[k]),
-                        "true_range_m": float(dist[k]), "range_m": float(noisy[k]),
-                        "range_sigma_m": float(sig[k]), "quality": float(q[k]),
-                        "reported_x": p_rep[k, 0], "reported_y": p_rep[k, 1],
-                        "reported_z": p_rep[k, 2], "truth_x": pos[r, j[k], 0],
-                        "truth_y": pos[r, j[k], 1], "truth_z": pos[r, j[k], 2],
-                    })
-        recv = np.concatenate(recv)
-        send = np.concatenate(send)
-        rng_m = np.concatenate(rng_m)
-        sig_m = np.concatenate(sig_m)
-        q_m = np.concatenate(q_m)
-        rep_pos = np.concatenate(rep_pos)
-        rep_cov = np.concatenate(rep_cov)
-        no_cov = np.concatenate(mal_m)
+            sp, sc = attack.broadcast(pos[r], malicious[r], d.rng["adversary_noise"])
+            spoof_pos[r] = sp
+            if sc is not None:
+                spoof_cov = np.zeros((r_count, n, 3, 3)) if spoof_cov is None else spoof_cov
+                spoof_cov[r] = sc
+        n_heard = np.bincount(run_of * n + i, minlength=b).reshape(r_count, n)
+        if lk.model == "linear":
+            q = np.maximum(0.0, 1.0 - dist / lk.radius_m)
+            arrived = np.ones(dist.shape, dtype=bool)
+        else:
+            bounds = np.concatenate([[0], np.cumsum(per_run)])
+            q = np.empty(dist.shape)
+            arrived = np.empty(dist.shape, dtype=bool)
+            for r, d in enumerate(draws):
+                sl = slice(bounds[r], bounds[r + 1])
+                q[sl], arrived[sl] = links[r].quality(i[sl], j[sl], dist[sl], d.rng["links"])
+        keep = arrived & honest[run_of, i]
+        run_of, i, j, dist, sig, noisy, q = (x[keep] for x in (run_of, i, j, dist, sig, noisy, q))
+        bad = malicious[run_of, j]
+        rep_pos = np.where(bad[:, None], spoof_pos[run_of, j], broadcast_pos[run_of, j])
+        rep_cov = broadcast_cov[run_of, j]
+        if spoof_cov is not None:
+            rep_cov = np.where(bad[:, None, None], spoof_cov[run_of, j], rep_cov)
+        no_cov = bad & (spoof_cov is None)  # senders that report no covariance
+        recv, send, rng_m, sig_m, q_m = run_of * n + i, j, noisy, sig, q
+        if messages is not None:
+            for k in range(i.size):
+                messages.append({
+                    "run": run_offset + int(run_of[k]), "epoch": t, "uav": int(i[k]),
+                    "neighbour": int(j[k]), "malicious": bool(bad[k]),
+                    "true_range_m": float(dist[k]), "range_m": float(noisy[k]),
+                    "range_sigma_m": float(sig[k]), "quality": float(q[k]),
+                    "reported_x": rep_pos[k, 0], "reported_y": rep_pos[k, 1],
+                    "reported_z": rep_pos[k, 2], "truth_x": pos[run_of[k], j[k], 0],
+                    "truth_y": pos[run_of[k], j[k], 1], "truth_z": pos[run_of[k], j[k], 2],
+                })
         counts = np.bincount(recv, minlength=b)
         width = max(1, int(counts.max()) if counts.size else 1)
         start = np.concatenate([[0], np.cumsum(counts)[:-1]])

@@ -129,7 +129,8 @@ def test_unwritable_output_directory(tmp_path):
 
 
 def test_progress_bar_on_stderr_for_long_work(tmp_path):
-    res = fg("ensemble", "--runs", "30", "--out", str(tmp_path))
+    res = fg("ensemble", "--runs", "30", "--backend", "gtsam", "--chunk-runs", "5",
+             "--out", str(tmp_path))
     assert res.returncode == 0
     assert "ensemble: 30/30 runs 100.0%" in res.stderr
 

@@ -1,0 +1,249 @@
+"""Where the runs of an experiment are computed: serially, in a local process pool, or on Dask.
+
+Work is cut into chunks of consecutive runs with a fixed size, independent of the executor and
+of the number of workers; each chunk is computed by one pure function of (scenario, seeds,
+offset, backend, reducer), so every executor produces the same numbers, and results are put
+back in run order whatever order chunks finish in. Workers receive seeds and plain
+configuration (the scenario as a dict), never GTSAM objects. Chunks that finish are persisted
+by a :class:`ChunkStore` when one is given, so an interrupted sweep resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import multiprocessing
+import os
+import pickle
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+import sim
+
+from . import metrics as m
+from .io import atomic_write
+
+__all__ = ["Task", "EXECUTORS", "REDUCERS", "ExecutorError", "ChunkStore", "Runner",
+           "run_tasks", "make_tasks", "compute", "DEFAULT_CHUNK_RUNS"]
+
+#: How the runs are computed.
+EXECUTORS = ("serial", "process", "dask")
+#: Runs per chunk (fixed: results must not depend on the executor or the number of workers).
+DEFAULT_CHUNK_RUNS = 50
+
+
+class ExecutorError(sim.ScenarioError):
+    """The executor cannot run (a missing optional dependency, an unreachable scheduler)."""
+
+
+def _ensemble_reduce(rows: pd.DataFrame) -> pd.DataFrame:
+    return m.honest_epoch_means(rows)
+
+
+def _cohort_reduce(rows: pd.DataFrame) -> pd.DataFrame:
+    return m.cohort_epoch_means(rows)
+
+
+def _final_reduce(rows: pd.DataFrame) -> pd.DataFrame:
+    final = m.final_epoch_errors(rows)
+    return pd.DataFrame({"run": final.index.to_numpy(), "final_err": final.to_numpy()})
+
+
+def _rows(rows: pd.DataFrame) -> pd.DataFrame:
+    return rows
+
+
+#: Per-chunk reductions of the tidy rows, by name (names travel to workers, functions do not).
+REDUCERS: dict[str, Callable[[pd.DataFrame], pd.DataFrame]] = {
+    "ensemble": _ensemble_reduce,
+    "cohort": _cohort_reduce,
+    "final": _final_reduce,
+    "rows": _rows,
+}
+
+
+@dataclass(frozen=True)
+class Task:
+    """One chunk: ``seeds`` of ``scenario`` (a Scenario dict) as runs offset, offset + 1, ...,
+    reduced by ``reducer``; ``tag`` names the arm or point it belongs to."""
+
+    tag: str
+    scenario: dict
+    seeds: tuple[int, ...]
+    offset: int
+    backend: str
+    reducer: str
+
+    def key(self) -> str:
+        """A stable digest of everything that determines this chunk's result."""
+        text = json.dumps([self.tag, self.scenario, self.seeds, self.offset, self.backend,
+                           self.reducer], sort_keys=True, default=repr)
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def compute(task: Task) -> pd.DataFrame:
+    """Run one chunk (the function every executor calls)."""
+    scenario = sim.Scenario.from_dict(task.scenario)
+    if task.backend == "batch":
+        rows = sim.run_many_lockstep(scenario, list(task.seeds), run_offset=task.offset)
+    else:
+        rows = pd.concat([sim.run(scenario, s, run_index=task.offset + k, backend="gtsam")
+                          for k, s in enumerate(task.seeds)], ignore_index=True)
+    return REDUCERS[task.reducer](rows)
+
+
+def make_tasks(tag: str, scenario: sim.Scenario, seeds: Sequence[int], backend: str,
+               reducer: str, chunk_runs: int = DEFAULT_CHUNK_RUNS) -> list[Task]:
+    """Cut ``seeds`` into chunks of ``chunk_runs`` consecutive runs."""
+    if backend not in sim.BACKENDS:
+        raise sim.ScenarioError(f"backend must be one of {', '.join(sim.BACKENDS)}, "
+                                f"got {backend!r}")
+    data = scenario.to_dict()
+    return [Task(tag, data, tuple(int(s) for s in seeds[k:k + chunk_runs]), k, backend, reducer)
+            for k in range(0, len(seeds), chunk_runs)]
+
+
+class ChunkStore:
+    """Finished chunks in ``directory``, one pickle per chunk named by the chunk's key, each
+    written atomically: a killed sweep loses at most the chunks in flight."""
+
+    def __init__(self, directory: str | Path, resume: bool = False) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            for old in self.directory.glob("chunk-*.pkl"):
+                old.unlink()
+
+    def _path(self, task: Task) -> Path:
+        return self.directory / f"chunk-{task.key()}.pkl"
+
+    def load(self, task: Task) -> pd.DataFrame | None:
+        path = self._path(task)
+        if not path.exists():
+            return None
+        with open(path, "rb") as fh:
+            return pickle.load(fh)
+
+    def save(self, task: Task, result: pd.DataFrame) -> None:
+        def write(tmp: str) -> None:
+            with open(tmp, "wb") as fh:
+                pickle.dump(result, fh, protocol=pickle.HIGHEST_PROTOCOL)
+                fh.flush()
+                os.fsync(fh.fileno())
+        atomic_write(self._path(task), write)
+
+    def done(self, tasks: Iterable[Task]) -> int:
+        return sum(self._path(t).exists() for t in tasks)
+
+
+def _dask_client(jobs: int, scheduler: str | None):
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise ExecutorError('--executor dask needs Dask: pip install ".[dask]"') from None
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except OSError as exc:
+            raise ExecutorError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+    cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
+                           dashboard_address=None, silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+class Runner:
+    """An executor kept open across several experiments (one process pool or Dask client for
+    all of them, so workers start once). Use as a context manager, or call :meth:`close`."""
+
+    def __init__(self, executor: str = "serial", jobs: int = 1,
+                 scheduler: str | None = None) -> None:
+        if executor not in EXECUTORS:
+            raise ExecutorError(
+                f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+        if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+            raise ExecutorError(f"jobs must be a positive integer, got {jobs!r}")
+        self.executor, self.jobs, self.scheduler = executor, jobs, scheduler
+        self._pool = None
+        self._client = None
+        self._cluster = None
+        if executor == "dask":  # fail early and clearly when Dask is missing or unreachable
+            self._client, self._cluster = _dask_client(jobs, scheduler)
+
+    def __enter__(self) -> Runner:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    def run(self, tasks: Sequence[Task], store: ChunkStore | None = None,
+            progress: Callable[[int, int], None] | None = None) -> list[pd.DataFrame]:
+        """Compute every task (skipping those ``store`` has), return results in task order.
+
+        ``progress(done_runs, total_runs)`` is called as chunks finish.
+        """
+        results: list[pd.DataFrame | None] = [None] * len(tasks)
+        total = sum(len(t.seeds) for t in tasks)
+        done_runs = 0
+        pending = []
+        for k, task in enumerate(tasks):
+            cached = store.load(task) if store is not None else None
+            if cached is not None:
+                results[k] = cached
+                done_runs += len(task.seeds)
+            else:
+                pending.append(k)
+        if progress is not None and done_runs:
+            progress(done_runs, total)
+
+        def finish(k: int, result: pd.DataFrame) -> None:
+            nonlocal done_runs
+            results[k] = result
+            if store is not None:
+                store.save(tasks[k], result)
+            done_runs += len(tasks[k].seeds)
+            if progress is not None:
+                progress(done_runs, total)
+
+        if self.executor == "serial" or not pending:
+            for k in pending:
+                finish(k, compute(tasks[k]))
+        elif self.executor == "process":
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(
+                    max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
+            futures = {self._pool.submit(compute, tasks[k]): k for k in pending}
+            while futures:
+                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    finish(futures.pop(fut), fut.result())
+        else:
+            from dask.distributed import as_completed
+            futures = self._client.map(compute, [tasks[k] for k in pending], pure=False)
+            index = {f.key: k for f, k in zip(futures, pending, strict=True)}
+            for fut in as_completed(futures):
+                finish(index[fut.key], fut.result())
+        return results  # type: ignore[return-value]
+
+
+def run_tasks(tasks: Sequence[Task], executor: str = "serial", jobs: int = 1,
+              scheduler: str | None = None, store: ChunkStore | None = None,
+              progress: Callable[[int, int], None] | None = None) -> list[pd.DataFrame]:
+    """Compute ``tasks`` with a Runner opened for just this call."""
+    with Runner(executor, jobs, scheduler) as runner:
+        return runner.run(tasks, store, progress)

@@ -1,0 +1,136 @@
+"""Executors give byte-identical CSVs; killed sweeps resume to the same files."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pandas as pd
+import pytest
+
+import analysis as an
+import sim
+from analysis.executors import ChunkStore, ExecutorError, Runner, make_tasks, run_tasks
+
+FAST = sim.Scenario.paper().with_(world={"epochs": 8})
+
+
+def fg(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "analysis", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def run_cli(*args):
+    proc = fg(*args)
+    out, err = proc.communicate(timeout=600)
+    return proc.returncode, out, err
+
+
+def test_chunks_do_not_depend_on_executor_or_jobs():
+    seeds = an.run_seeds(3, 12)
+    tasks = make_tasks("t", FAST, seeds, "batch", "ensemble", chunk_runs=5)
+    assert [len(t.seeds) for t in tasks] == [5, 5, 2]
+    assert [t.offset for t in tasks] == [0, 5, 10]
+    serial = run_tasks(tasks)
+    pooled = run_tasks(tasks, "process", jobs=2)
+    for a, b in zip(serial, pooled, strict=True):
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
+
+
+@pytest.mark.parametrize("executor", ["process", "dask"])
+def test_cli_csvs_are_byte_identical_across_executors(tmp_path, executor):
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[world]\nepochs = 8\n")
+    common = ["malicious", "--runs", "6", "--seed", "4", "--fractions", "0,0.4", "--config",
+              str(cfg), "--chunk-runs", "2", "--quiet"]
+    rc, _, err = run_cli(*common, "--out", str(tmp_path / "serial"))
+    assert rc == 0, err
+    rc, _, err = run_cli(*common, "--out", str(tmp_path / executor), "--executor", executor,
+                         "--jobs", "2")
+    assert rc == 0, err
+    for name in ("malicious_sweep.csv", "malicious_runs.csv"):
+        serial = (tmp_path / "serial" / name).read_bytes()
+        assert serial == (tmp_path / executor / name).read_bytes()
+
+
+def test_backends_in_the_cli(tmp_path):
+    cfg = tmp_path / "calm.toml"  # no cold start: the two backends agree to 1e-8 (test_batch)
+    cfg.write_text("[world]\nepochs = 6\n[fixes]\ncold_epochs = 0\n")
+    for backend in ("gtsam", "batch"):
+        rc, _, err = run_cli("ensemble", "--runs", "3", "--config", str(cfg), "--backend",
+                             backend, "--out", str(tmp_path / backend), "--quiet")
+        assert rc == 0, err
+    a = pd.read_csv(tmp_path / "gtsam" / "ensemble_epochs.csv")
+    b = pd.read_csv(tmp_path / "batch" / "ensemble_epochs.csv")
+    pd.testing.assert_frame_equal(a, b, check_exact=False, rtol=1e-8, atol=1e-8)
+
+
+def test_store_resumes_and_fresh_start_discards(tmp_path):
+    seeds = an.run_seeds(1, 6)
+    tasks = make_tasks("t", FAST, seeds, "batch", "final", chunk_runs=2)
+    store = ChunkStore(tmp_path / "c")
+    first = run_tasks(tasks[:2], store=store)
+    assert store.done(tasks) == 2
+    calls = []
+    resumed = Runner().run(tasks, ChunkStore(tmp_path / "c", resume=True),
+                           progress=lambda d, t: calls.append((d, t)))
+    assert calls[0] == (4, 6)  # the stored chunks count as done at once
+    for a, b in zip(first, resumed[:2], strict=True):
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
+    assert ChunkStore(tmp_path / "c", resume=False).done(tasks) == 0
+
+
+def test_killed_sweep_resumes_to_the_same_csvs(tmp_path):
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[world]\nepochs = 10\n")
+    common = ["malicious", "--runs", "40", "--seed", "9", "--fractions", "0,0.2,0.4",
+              "--config", str(cfg), "--chunk-runs", "2", "--quiet", "--backend", "gtsam"]
+    rc, _, err = run_cli(*common, "--out", str(tmp_path / "whole"))
+    assert rc == 0, err
+    out = tmp_path / "killed"
+    proc = fg(*common, "--out", str(out))
+    chunks = out / ".chunks" / "malicious"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        if chunks.exists() and len(list(chunks.glob("chunk-*.pkl"))) >= 5:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate()
+    done = len(list(chunks.glob("chunk-*.pkl")))
+    assert 5 <= done < 60, done  # killed midway: 60 chunks in all
+    assert not (out / "malicious_sweep.csv").exists()
+    assert not list(chunks.glob("*.tmp"))  # nothing half-written is left as a chunk
+    rc, _, err = run_cli(*common, "--out", str(out), "--resume")
+    assert rc == 0, err
+    for name in ("malicious_sweep.csv", "malicious_runs.csv"):
+        assert (out / name).read_bytes() == (tmp_path / "whole" / name).read_bytes()
+
+
+def test_executor_errors():
+    with pytest.raises(ExecutorError, match="executor must be one of"):
+        Runner("threads")
+    with pytest.raises(ExecutorError, match="jobs must be a positive integer"):
+        Runner("process", 0)
+
+
+def test_dask_missing_is_one_line(tmp_path):
+    # Hide dask from a child interpreter: the CLI must say what to install.
+    blocker = tmp_path / "dask"
+    blocker.mkdir()
+    (blocker / "__init__.py").write_text("raise ImportError('no dask here')\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    proc = fg("ensemble", "--runs", "2", "--executor", "dask", "--out", str(tmp_path / "o"),
+              env=env)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2
+    assert err.strip() == 'fg-refine: error: --executor dask needs Dask: pip install ".[dask]"'
+
+
+def test_scheduler_without_dask_executor_is_a_usage_error(tmp_path):
+    rc, _, err = run_cli("ensemble", "--runs", "2", "--scheduler", "tcp://127.0.0.1:1",
+                         "--out", str(tmp_path))
+    assert rc == 2 and err.strip() == "fg-refine: --scheduler needs --executor dask"
