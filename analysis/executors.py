@@ -156,6 +156,9 @@ def _dask_client(jobs: int, scheduler: str | None):
     return Client(cluster), cluster
 
 
+_BLAS_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 class Runner:
     """An executor kept open across several experiments (one process pool or Dask client for
     all of them, so workers start once). Use as a context manager, or call :meth:`close`."""
@@ -168,6 +171,7 @@ class Runner:
         if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
             raise ExecutorError(f"jobs must be a positive integer, got {jobs!r}")
         self.executor, self.jobs, self.scheduler = executor, jobs, scheduler
+        self._saved_env: dict[str, str | None] = {}
         self._pool = None
         self._client = None
         self._cluster = None
@@ -184,6 +188,12 @@ class Runner:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        for name, value in self._saved_env.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+        self._saved_env = {}
         if self._client is not None:
             self._client.close()
             self._client = None
@@ -225,6 +235,11 @@ class Runner:
                 finish(k, compute(tasks[k]))
         elif self.executor == "process":
             if self._pool is None:
+                # One BLAS thread per worker: the workers are the parallelism (as Dask's nannies
+                # do). Spawned children read these at start; they are restored on close().
+                for name in _BLAS_THREADS:
+                    self._saved_env[name] = os.environ.get(name)
+                    os.environ.setdefault(name, "1")
                 self._pool = ProcessPoolExecutor(
                     max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
             futures = {self._pool.submit(compute, tasks[k]): k for k in pending}

@@ -10,7 +10,6 @@ as drawing epoch by epoch); draws per link are made each epoch, in a canonical l
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .scenario import Scenario
 
@@ -88,6 +87,8 @@ def links_within(position: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.
         np.fill_diagonal(near, False)
         i, j = np.nonzero(near)  # row-major: sorted by (i, j)
         return i, j
+    from scipy.spatial import cKDTree  # only large swarms need it (0.3 s to import)
+
     pairs = cKDTree(position).query_pairs(radius_m, output_type="ndarray")
     if pairs.size == 0:
         return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
