@@ -10,6 +10,7 @@ from .experiments import (
     cold_start_scenario,
     ensemble,
     malicious_sweep,
+    reproduce,
     run_many,
     run_seeds,
 )
@@ -24,6 +25,7 @@ __all__ = [
     "cold_start_scenario",
     "ensemble",
     "malicious_sweep",
+    "reproduce",
     "run_many",
     "run_seeds",
 ]

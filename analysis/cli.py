@@ -116,6 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("malicious", parents=[common, many], help="experiment 3 (paper Fig. 4)")
     p.add_argument("--fractions", type=_fractions, default=list(ex.DEFAULT_FRACTIONS),
                    help="malicious fractions (default 0,0.1,0.2,0.3,0.4,0.5)")
+    p.add_argument("--attack", choices=sim.ATTACKS, default=None,
+                   help="adversary model (default: the config's, else spoofing)")
     p.set_defaults(handler=cmd_malicious)
     p = sub.add_parser("reproduce", parents=[common, many],
                        help="all three experiments, every figure and paper_comparison.csv")
@@ -210,6 +212,8 @@ def cmd_cold_start(args, out: Path) -> list[Path]:
 
 def cmd_malicious(args, out: Path) -> list[Path]:
     scenario = _scenario(args)
+    if args.attack:
+        scenario = scenario.with_(adversary={"attack": args.attack})
     with _runner(args) as runner:
         result = ex.malicious_sweep(scenario, args.runs, args.seed, args.fractions,
                                     _progress(args, "malicious"), _options(args, out, runner))
@@ -223,12 +227,8 @@ def cmd_reproduce(args, out: Path) -> list[Path]:
                save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
                            args.format)]
     with _runner(args) as runner:
-        options = _options(args, out, runner)
-        ens = ex.ensemble(scenario, args.runs, args.seed, _progress(args, "ensemble"), options)
-        cold = ex.cold_start(scenario, args.runs, args.seed, _progress(args, "cold-start"),
-                             options=options)
-        sweep = ex.malicious_sweep(scenario, args.runs, args.seed, ex.DEFAULT_FRACTIONS,
-                                   _progress(args, "malicious"), options)
+        ens, cold, sweep = ex.reproduce(scenario, args.runs, args.seed,
+                                        _progress(args, "reproduce"), _options(args, out, runner))
     written += _write_ensemble(args, out, ens)
     written += _write_cold(args, out, cold)
     written += _write_sweep(args, out, sweep)

@@ -34,7 +34,7 @@ __all__ = ["Task", "EXECUTORS", "REDUCERS", "ExecutorError", "ChunkStore", "Runn
 #: How the runs are computed.
 EXECUTORS = ("serial", "process", "dask")
 #: Runs per chunk (fixed: results must not depend on the executor or the number of workers).
-DEFAULT_CHUNK_RUNS = 50
+DEFAULT_CHUNK_RUNS = 100
 
 
 class ExecutorError(sim.ScenarioError):
@@ -201,18 +201,21 @@ class Runner:
             self._cluster.close()
             self._cluster = None
 
-    def run(self, tasks: Sequence[Task], store: ChunkStore | None = None,
+    def run(self, tasks: Sequence[Task],
+            store: ChunkStore | Sequence[ChunkStore | None] | None = None,
             progress: Callable[[int, int], None] | None = None) -> list[pd.DataFrame]:
-        """Compute every task (skipping those ``store`` has), return results in task order.
+        """Compute every task (skipping those its store has), return results in task order.
 
+        ``store``: one ChunkStore for all tasks, or one (or None) per task.
         ``progress(done_runs, total_runs)`` is called as chunks finish.
         """
+        stores = list(store) if isinstance(store, list | tuple) else [store] * len(tasks)
         results: list[pd.DataFrame | None] = [None] * len(tasks)
         total = sum(len(t.seeds) for t in tasks)
         done_runs = 0
         pending = []
         for k, task in enumerate(tasks):
-            cached = store.load(task) if store is not None else None
+            cached = stores[k].load(task) if stores[k] is not None else None
             if cached is not None:
                 results[k] = cached
                 done_runs += len(task.seeds)
@@ -224,8 +227,8 @@ class Runner:
         def finish(k: int, result: pd.DataFrame) -> None:
             nonlocal done_runs
             results[k] = result
-            if store is not None:
-                store.save(tasks[k], result)
+            if stores[k] is not None:
+                stores[k].save(tasks[k], result)
             done_runs += len(tasks[k].seeds)
             if progress is not None:
                 progress(done_runs, total)

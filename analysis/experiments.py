@@ -17,7 +17,7 @@ import pandas as pd
 import sim
 
 from . import metrics as m
-from .executors import DEFAULT_CHUNK_RUNS, ChunkStore, Runner, make_tasks, run_tasks
+from .executors import DEFAULT_CHUNK_RUNS, ChunkStore, Runner, make_tasks
 
 __all__ = [
     "RunOptions",
@@ -30,6 +30,7 @@ __all__ = [
     "ensemble",
     "cold_start",
     "malicious_sweep",
+    "reproduce",
     "DEFAULT_FRACTIONS",
 ]
 
@@ -67,22 +68,52 @@ class RunOptions:
         return ChunkStore(Path(self.cache_dir) / name, resume=self.resume)
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """One experiment's work: (tag, scenario) parts run over ``seeds``, each chunk reduced by
+    ``reducer``; ``assemble`` turns {tag: reduced table} into the experiment's result."""
+
+    name: str
+    parts: list[tuple[str, sim.Scenario]]
+    seeds: list[int]
+    reducer: str
+    assemble: Callable[[dict[str, pd.DataFrame]], object]
+
+
+def _execute(plans: Sequence[_Plan], options: RunOptions | None, progress: Progress) -> list:
+    """Run the chunks of every plan in one go (so a pool stays busy across experiments), then
+    assemble each plan's result."""
+    options = options or RunOptions()
+    tasks, owner, stores = [], [], []
+    for k, plan in enumerate(plans):
+        store = options.store(plan.name)
+        for tag, scenario in plan.parts:
+            made = make_tasks(tag, scenario, plan.seeds, options.backend, plan.reducer,
+                              options.chunk_runs)
+            tasks += made
+            owner += [k] * len(made)
+            stores += [store] * len(made)
+    runner = options.runner
+    if runner is None:
+        with Runner(options.executor, options.jobs, options.scheduler) as runner:
+            results = runner.run(tasks, stores, progress)
+    else:
+        results = runner.run(tasks, stores, progress)
+    out = []
+    for k, plan in enumerate(plans):
+        parts: dict[str, list[pd.DataFrame]] = {}
+        for task, res, o in zip(tasks, results, owner, strict=True):
+            if o == k:
+                parts.setdefault(task.tag, []).append(res)
+        out.append(plan.assemble({tag: pd.concat(frames, ignore_index=True)
+                                  for tag, frames in parts.items()}))
+    return out
+
+
 def _compute(name: str, parts: list[tuple[str, sim.Scenario]], seeds: list[int], reducer: str,
              options: RunOptions | None, progress: Progress) -> dict[str, pd.DataFrame]:
     """Run every (tag, scenario) part over ``seeds``; return the reduced table of each part."""
-    options = options or RunOptions()
-    tasks = []
-    for tag, scenario in parts:
-        tasks += make_tasks(tag, scenario, seeds, options.backend, reducer, options.chunk_runs)
-    if options.runner is not None:
-        results = options.runner.run(tasks, options.store(name), progress)
-    else:
-        results = run_tasks(tasks, options.executor, options.jobs, options.scheduler,
-                            options.store(name), progress)
-    out: dict[str, list[pd.DataFrame]] = {}
-    for task, res in zip(tasks, results, strict=True):
-        out.setdefault(task.tag, []).append(res)
-    return {tag: pd.concat(frames, ignore_index=True) for tag, frames in out.items()}
+    return _execute([_Plan(name, parts, seeds, reducer, lambda d: d)], options, progress)[0]
 
 
 def run_seeds(master_seed: int, runs: int) -> list[int]:
@@ -123,16 +154,24 @@ class EnsembleResult:
     runs: pd.DataFrame
 
 
+def _ensemble_plan(scenario: sim.Scenario | None, runs: int, seed: int) -> _Plan:
+    scenario = _base(scenario)
+    seeds = run_seeds(seed, runs)
+
+    def assemble(parts: dict[str, pd.DataFrame]) -> EnsembleResult:
+        per_run = parts["ensemble"]
+        per_run.insert(1, "seed", [seeds[r] for r in per_run["run"]])
+        epochs = m.per_epoch_band(per_run, {"local_err": "local", "refined_err": "refined"})
+        return EnsembleResult(epochs,
+                              per_run[["run", "seed", "epoch", "local_err", "refined_err"]])
+
+    return _Plan("ensemble", [("ensemble", scenario)], seeds, "ensemble", assemble)
+
+
 def ensemble(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
              progress: Progress = None, options: RunOptions | None = None) -> EnsembleResult:
     """Experiment 1: the scenario as given (published: 20 % spoofers), ``runs`` runs."""
-    scenario = _base(scenario)
-    seeds = run_seeds(seed, runs)
-    per_run = _compute("ensemble", [("ensemble", scenario)], seeds, "ensemble", options,
-                       progress)["ensemble"]
-    per_run.insert(1, "seed", [seeds[r] for r in per_run["run"]])
-    epochs = m.per_epoch_band(per_run, {"local_err": "local", "refined_err": "refined"})
-    return EnsembleResult(epochs, per_run[["run", "seed", "epoch", "local_err", "refined_err"]])
+    return _execute([_ensemble_plan(scenario, runs, seed)], options, progress)[0]
 
 
 # --- experiment 2: cold-start cohort ------------------------------------------------------------
@@ -173,10 +212,25 @@ def cold_start(scenario: sim.Scenario | None = None, runs: int = 100, seed: int 
     Windows: cold = epochs 0..cold_epochs-1, post = cold_epochs..last. Recovery: the first epoch
     t >= cold_epochs whose cohort error is <= recovery_threshold_m for recovery_hold epochs.
     """
+    plan = _cold_start_plan(scenario, runs, seed, cohort_size, cold_epochs,
+                            recovery_threshold_m, recovery_hold)
+    return _execute([plan], options, progress)[0]
+
+
+def _cold_start_plan(scenario, runs, seed, cohort_size=4, cold_epochs=10,
+                     recovery_threshold_m=5.0, recovery_hold=3) -> _Plan:
     scenario = cold_start_scenario(scenario, cohort_size, cold_epochs)
     seeds = run_seeds(seed, runs)
-    per_epoch = _compute("cold_start", [("cohort", scenario)], seeds, "cohort", options,
-                         progress)["cohort"]
+
+    def assemble(parts: dict[str, pd.DataFrame]) -> ColdStartResult:
+        return _cold_start_tables(parts["cohort"], seeds, cold_epochs, recovery_threshold_m,
+                                  recovery_hold)
+
+    return _Plan("cold_start", [("cohort", scenario)], seeds, "cohort", assemble)
+
+
+def _cold_start_tables(per_epoch: pd.DataFrame, seeds: list[int], cold_epochs: int,
+                       recovery_threshold_m: float, recovery_hold: int) -> ColdStartResult:
     last = int(per_epoch["epoch"].max())
     cols = ("baseline_err", "refined_err")
     cold = m.window_means(per_epoch, 0, cold_epochs - 1, cols)
@@ -249,28 +303,46 @@ def _fractions(fractions: Sequence[float]) -> list[float]:
     return out
 
 
-def malicious_sweep(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
-                    fractions: Sequence[float] = DEFAULT_FRACTIONS,
-                    progress: Progress = None, options: RunOptions | None = None) -> SweepResult:
-    """Experiment 3: each fraction, each run seed twice (trust, no trust); metric: final-epoch
-    mean honest refined error."""
+def _sweep_plan(scenario, runs, seed, fractions) -> _Plan:
     scenario = _base(scenario)
     fracs = _fractions(fractions)
     seeds = run_seeds(seed, runs)
     parts = [(f"{f!r}/{arm}", scenario.with_(adversary={"fraction": f},
                                              refine={"trust": arm == "trust"}))
              for f in fracs for arm in ARMS]
-    finals = _compute("malicious", parts, seeds, "final", options, progress)
-    records = []
-    for f in fracs:
-        for arm in ARMS:
-            final = finals[f"{f!r}/{arm}"]
-            for r, err in zip(final["run"], final["final_err"], strict=True):
-                records.append((f, arm, int(r), seeds[int(r)], float(err)))
-    per_run = pd.DataFrame(records, columns=["fraction", "arm", "run", "seed", "final_err"])
-    table = []
-    for (f, arm), group in per_run.groupby(["fraction", "arm"], sort=False):
-        mean, p10, p90 = m.band(group["final_err"])
-        table.append((f, arm, mean, p10, p90, int(group["final_err"].notna().sum())))
-    return SweepResult(pd.DataFrame(table, columns=["fraction", "arm", "mean", "p10", "p90",
-                                                    "runs"]), per_run)
+
+    def assemble(finals: dict[str, pd.DataFrame]) -> SweepResult:
+        records = []
+        for f in fracs:
+            for arm in ARMS:
+                final = finals[f"{f!r}/{arm}"]
+                for r, err in zip(final["run"], final["final_err"], strict=True):
+                    records.append((f, arm, int(r), seeds[int(r)], float(err)))
+        per_run = pd.DataFrame(records, columns=["fraction", "arm", "run", "seed", "final_err"])
+        table = []
+        for (f, arm), group in per_run.groupby(["fraction", "arm"], sort=False):
+            mean, p10, p90 = m.band(group["final_err"])
+            table.append((f, arm, mean, p10, p90, int(group["final_err"].notna().sum())))
+        return SweepResult(pd.DataFrame(table, columns=["fraction", "arm", "mean", "p10", "p90",
+                                                        "runs"]), per_run)
+
+    return _Plan("malicious", parts, seeds, "final", assemble)
+
+
+def malicious_sweep(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
+                    fractions: Sequence[float] = DEFAULT_FRACTIONS,
+                    progress: Progress = None, options: RunOptions | None = None) -> SweepResult:
+    """Experiment 3: each fraction, each run seed twice (trust, no trust); metric: final-epoch
+    mean honest refined error."""
+    return _execute([_sweep_plan(scenario, runs, seed, fractions)], options, progress)[0]
+
+
+def reproduce(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
+              progress: Progress = None, options: RunOptions | None = None
+              ) -> tuple[EnsembleResult, ColdStartResult, SweepResult]:
+    """The three experiments with their published settings, their chunks run together (a pool
+    stays busy across all of them); the same results as calling the three one by one."""
+    plans = [_ensemble_plan(scenario, runs, seed), _cold_start_plan(scenario, runs, seed),
+             _sweep_plan(scenario, runs, seed, DEFAULT_FRACTIONS)]
+    ens, cold, sweep = _execute(plans, options, progress)
+    return ens, cold, sweep

@@ -30,12 +30,10 @@ def _fmt(xs: list[float], unit: str = "s") -> str:
     return f"min {xs[0]:.2f}  median {statistics.median(xs):.2f}  max {xs[-1]:.2f} {unit}"
 
 
-def _three(runner: Runner | None, runs: int = 100, seed: int = 1) -> float:
-    options = an.RunOptions(runner=runner)
+def _three(runner: Runner | None, runs: int = 100, seed: int = 1, chunk_runs: int = 100) -> float:
+    options = an.RunOptions(runner=runner, chunk_runs=chunk_runs)
     start = time.perf_counter()
-    an.ensemble(runs=runs, seed=seed, options=options)
-    an.cold_start(runs=runs, seed=seed, options=options)
-    an.malicious_sweep(runs=runs, seed=seed, options=options)
+    an.reproduce(runs=runs, seed=seed, options=options)
     return time.perf_counter() - start
 
 

@@ -148,7 +148,7 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
     w, fx, lk = scenario.world, scenario.fixes, scenario.links
     n, epochs, dt, r_count = w.n_uavs, w.epochs, w.dt_s, len(seeds)
     draws = [RunDraws(scenario, s) for s in seeds]
-    attack = make_attack(scenario.adversary)
+    attacks = [make_attack(scenario.adversary) for _ in seeds]
     links = [_Links(scenario) for _ in seeds]
     config = node_config(scenario)
 
@@ -213,12 +213,19 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         noisy = np.maximum(dist + noise * sig, 0.0)
         spoof_pos = np.empty((r_count, n, 3))
         spoof_cov = None
+        has_cov = np.zeros(r_count, dtype=bool)  # runs whose attack reports a covariance
+        to_bad = malicious[run_of, j]
         for r, d in enumerate(draws):
-            sp, sc = attack.broadcast(pos[r], malicious[r], d.rng["adversary_noise"])
+            sp, sc = attacks[r].broadcast(t, pos[r], malicious[r], d.rng["adversary_noise"])
             spoof_pos[r] = sp
             if sc is not None:
-                spoof_cov = np.zeros((r_count, n, 3, 3)) if spoof_cov is None else spoof_cov
+                if spoof_cov is None:
+                    spoof_cov = np.repeat(np.eye(3)[None, None], r_count, 0).repeat(n, 1)
                 spoof_cov[r] = sc
+                has_cov[r] = True
+            hit = to_bad & (run_of == r)
+            if hit.any():  # the attack may tamper with the ranges measured to its UAVs
+                noisy[hit] = attacks[r].ranges(t, noisy[hit], d.rng["adversary_noise"])
         n_heard = np.bincount(run_of * n + i, minlength=b).reshape(r_count, n)
         if lk.model == "linear":
             q = np.maximum(0.0, 1.0 - dist / lk.radius_m)
@@ -237,7 +244,7 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         rep_cov = broadcast_cov[run_of, j]
         if spoof_cov is not None:
             rep_cov = np.where(bad[:, None, None], spoof_cov[run_of, j], rep_cov)
-        no_cov = bad & (spoof_cov is None)  # senders that report no covariance
+        no_cov = bad & ~has_cov[run_of]  # senders that report no covariance
         recv, send, rng_m, sig_m, q_m = run_of * n + i, j, noisy, sig, q
         if messages is not None:
             for k in range(i.size):

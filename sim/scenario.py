@@ -30,8 +30,9 @@ __all__ = [
     "PRESETS",
 ]
 
-#: Adversary models the simulator knows (more come with later work).
-ATTACKS = ("spoofing",)
+#: Adversary models the simulator knows (see sim/adversary.py for each model).
+ATTACKS = ("spoofing", "covariance-lie", "range-enlarge", "range-reduce", "collusion", "drift",
+           "on-off")
 #: Refinement presets: the published method and this toolkit's default.
 PRESETS = ("paper", "default")
 
@@ -186,19 +187,34 @@ class Ranging:
 
 @dataclass(frozen=True)
 class Adversary:
-    """round(fraction * n_uavs) malicious UAVs, chosen uniformly per run. ``spoofing``
-    (published): each epoch each broadcasts truth + U(-spoof_box_m, spoof_box_m) per axis (a
-    fresh draw) and no covariance."""
+    """round(fraction * n_uavs) malicious UAVs, chosen uniformly per run, running ``attack``
+    (one of ATTACKS; each model and the parameters it reads are documented in sim/adversary.py).
+    ``spoofing`` (published): each epoch each broadcasts truth + U(-spoof_box_m, spoof_box_m) per
+    axis (a fresh draw) and no covariance."""
 
     fraction: float = 0.2
     attack: str = "spoofing"
     spoof_box_m: float = 20.0
+    claimed_sigma_m: float = 0.05
+    range_bias_m: float = 5.0
+    collusion_offset_m: float = 15.0
+    drift_m_per_epoch: float = 0.3
+    on_epochs: int = 5
+    off_epochs: int = 5
+    report_sigma_m: float = 1.0
 
     def __post_init__(self) -> None:
         _num("adversary.fraction", self.fraction, low=0.0, high=1.0)
         _check(self.attack in ATTACKS, "adversary.attack", self.attack,
                "one of " + ", ".join(ATTACKS))
         _num("adversary.spoof_box_m", self.spoof_box_m, low=0.0)
+        _num("adversary.claimed_sigma_m", self.claimed_sigma_m, low=0.0, low_open=True)
+        _num("adversary.range_bias_m", self.range_bias_m, low=0.0)
+        _num("adversary.collusion_offset_m", self.collusion_offset_m, low=0.0)
+        _num("adversary.drift_m_per_epoch", self.drift_m_per_epoch, low=0.0)
+        _num("adversary.on_epochs", self.on_epochs, low=1, integer=True)
+        _num("adversary.off_epochs", self.off_epochs, low=0, integer=True)
+        _num("adversary.report_sigma_m", self.report_sigma_m, low=0.0, low_open=True)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,97 @@
+"""The attack suite: each model does what sim/adversary.py documents."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import sim
+
+
+def messages(attack: str, epochs: int = 12, fraction: float = 0.3, seed: int = 8, **params):
+    s = sim.Scenario.paper().with_(world={"epochs": epochs},
+                                   adversary={"attack": attack, "fraction": fraction, **params})
+    msgs: list = []
+    rows = sim.run(s, seed, messages=msgs, backend="batch")
+    m = pd.DataFrame(msgs)
+    for c in "xyz":
+        m[f"off_{c}"] = m[f"reported_{c}"] - m[f"truth_{c}"]
+    return rows, m
+
+
+def offsets(m):
+    return m[["off_x", "off_y", "off_z"]].to_numpy()
+
+
+def test_spoofing_and_covariance_lie_offsets():
+    for attack in ("spoofing", "covariance-lie"):
+        _, m = messages(attack)
+        bad = m[m.malicious]
+        assert np.all(np.abs(offsets(bad)) <= 20.0) and offsets(bad).std() > 8.0
+        honest = m[~m.malicious]
+        assert np.abs(honest["range_m"] - honest["true_range_m"]).max() < 6 * 0.9
+
+
+def test_covariance_lie_claims_a_tiny_covariance():
+    atk = sim.make_attack(sim.Adversary(attack="covariance-lie", claimed_sigma_m=0.05))
+    pos, cov = atk.broadcast(0, np.zeros((4, 3)), np.ones(4, bool), np.random.default_rng(1))
+    np.testing.assert_allclose(cov, np.broadcast_to(0.0025 * np.eye(3), (4, 3, 3)))
+    assert np.abs(pos).max() <= 20.0
+
+
+@pytest.mark.parametrize("attack, sign", [("range-enlarge", 1.0), ("range-reduce", -1.0)])
+def test_range_attacks_bias_the_ranges_measured_to_the_attacker(attack, sign):
+    _, m = messages(attack, range_bias_m=5.0)
+    bad = m[m.malicious]
+    err = bad["range_m"] - bad["true_range_m"]
+    expected = np.maximum(bad["true_range_m"] + sign * 5.0, 0.0) - bad["true_range_m"]
+    assert abs((err - expected).mean()) < 0.3  # ranging noise around the bias
+    assert np.abs(offsets(bad)).mean() < 1.5    # the positions it reports look honest
+    good = m[~m.malicious]
+    assert abs((good["range_m"] - good["true_range_m"]).mean()) < 0.2
+
+
+def test_colluders_share_one_constant_offset():
+    _, m = messages("collusion", collusion_offset_m=15.0)
+    off = offsets(m[m.malicious])
+    np.testing.assert_allclose(off, np.broadcast_to(off[0], off.shape), atol=1e-9)
+    assert np.linalg.norm(off[0]) == pytest.approx(15.0)
+
+
+def test_drift_grows_slowly_and_linearly():
+    _, m = messages("drift", drift_m_per_epoch=0.3)
+    bad = m[m.malicious]
+    size = np.linalg.norm(offsets(bad), axis=1)
+    np.testing.assert_allclose(size, 0.3 * (bad["epoch"].to_numpy() + 1), rtol=1e-9)
+
+
+def test_on_off_alternates():
+    _, m = messages("on-off", epochs=20, on_epochs=5, off_epochs=5)
+    bad = m[m.malicious]
+    on = (bad["epoch"] % 10) < 5
+    size = np.abs(offsets(bad))
+    assert size[on.to_numpy()].mean() > 5.0
+    assert size[~on.to_numpy()].mean() < 1.5
+
+
+def test_spoofing_stream_is_unchanged_by_the_suite():
+    # the published attack draws exactly one U(-20, 20) block of (N, 3) per epoch
+    atk = sim.make_attack(sim.Adversary())
+    rng = np.random.default_rng(5)
+    pos, cov = atk.broadcast(3, np.zeros((10, 3)), np.ones(10, bool), rng)
+    np.testing.assert_array_equal(pos, np.random.default_rng(5).uniform(-20, 20, (10, 3)))
+    assert cov is None
+
+
+def test_cli_attack_option(tmp_path):
+    import subprocess
+    import sys
+    res = subprocess.run([sys.executable, "-m", "analysis", "malicious", "--runs", "2",
+                          "--fractions", "0.4", "--attack", "drift", "--out", str(tmp_path),
+                          "--quiet"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert len(pd.read_csv(tmp_path / "malicious_sweep.csv")) == 2
+    res = subprocess.run([sys.executable, "-m", "analysis", "malicious", "--attack", "jam",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "invalid choice: 'jam'" in res.stderr
