@@ -204,8 +204,10 @@ class _Linearisation:
         dist = np.sqrt(dist_sq)
         use = active & (dist_sq >= self.near_sq)
         e = (dist - ranges) / s
-        w, _ = _kernel(e, self.config)
-        w = np.where(use, w, 0.0)
+        if self.config.kernel == "none":
+            w = use.astype(float)
+        else:
+            w = np.where(use, _kernel(e, self.config)[0], 0.0)
         inv = 1.0 / np.where(use, dist, 1.0)
         ux, uy, uz = dx * inv, dy * inv, dz * inv
         coef = w / (s * s)
@@ -242,8 +244,10 @@ class _Linearisation:
         return prior_cost + np.where(active, loss, 0.0).sum(axis=1)
 
 
-def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> BatchResult:
-    """Solve every problem of ``problems`` (see the module docstring)."""
+def solve_batch(problems: BatchProblems, config: RefineConfig | None = None,
+                with_cost: bool = True) -> BatchResult:
+    """Solve every problem of ``problems`` (see the module docstring). ``with_cost=False``
+    leaves ``cost`` at 0 (the callers that do not read it save its evaluation)."""
     if config is None:
         config = RefineConfig()
     elif not isinstance(config, RefineConfig):
@@ -298,8 +302,9 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
         ok &= np.isfinite(delta).all(axis=1)
         new_p = p[run] + delta
         ok &= np.isfinite(new_p).all(axis=1)
-        done[run[~ok]] = True
-        run, h, delta, new_p = run[ok], h[ok], delta[ok], new_p[ok]
+        if not ok.all():
+            done[run[~ok]] = True
+            run, h, delta, new_p = run[ok], h[ok], delta[ok], new_p[ok]
         last_h[run] = h
         have_h[run] = True
         step_sq = np.einsum("mi,mi->m", delta, delta)
@@ -348,7 +353,8 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None) -> 
     covariance[solve_idx] = cov
     iterations[solve_idx] = iters
     converged[solve_idx] = conv
-    cost[solve_idx] = lin.cost(None, final)
+    if with_cost:
+        cost[solve_idx] = lin.cost(None, final)
     return BatchResult(position, covariance, iterations, converged, cost, used)
 
 

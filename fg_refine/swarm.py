@@ -185,7 +185,7 @@ class SwarmNodes:
             res = solve_batch(BatchProblems(prior_pos[solve], prior_cov[solve], sel_pos[solve],
                                             sel_range[solve], np.where(sel_valid, sel_sigma,
                                                                        1.0)[solve],
-                                            weight[solve]), cfg.refine)
+                                            weight[solve]), cfg.refine, with_cost=False)
             position[solve] = res.position
             covariance[solve] = res.covariance
             iterations[solve] = res.iterations

@@ -44,6 +44,9 @@ def _honest_report(truth: np.ndarray, sigma_m: float, rng: np.random.Generator):
 class _Attack:
     """Default behaviour: truthful ranging."""
 
+    #: Whether ``ranges`` changes anything (the run loop skips it otherwise).
+    tampers_ranges = False
+
     def ranges(self, epoch: int, measured: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Ranges (metres) honest UAVs measure to malicious ones, given the untampered ones."""
         return measured
@@ -72,6 +75,8 @@ class CovarianceLie(_Attack):
 class RangeBias(_Attack):
     bias_m: float = 5.0
     report_sigma_m: float = 1.0
+
+    tampers_ranges = True
 
     def broadcast(self, epoch, truth, malicious, rng):
         return _honest_report(truth, self.report_sigma_m, rng)

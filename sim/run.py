@@ -215,6 +215,7 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         spoof_cov = None
         has_cov = np.zeros(r_count, dtype=bool)  # runs whose attack reports a covariance
         to_bad = malicious[run_of, j]
+        bounds = np.concatenate([[0], np.cumsum(per_run)])
         for r, d in enumerate(draws):
             sp, sc = attacks[r].broadcast(t, pos[r], malicious[r], d.rng["adversary_noise"])
             spoof_pos[r] = sp
@@ -223,15 +224,16 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
                     spoof_cov = np.repeat(np.eye(3)[None, None], r_count, 0).repeat(n, 1)
                 spoof_cov[r] = sc
                 has_cov[r] = True
-            hit = to_bad & (run_of == r)
-            if hit.any():  # the attack may tamper with the ranges measured to its UAVs
-                noisy[hit] = attacks[r].ranges(t, noisy[hit], d.rng["adversary_noise"])
+            if attacks[r].tampers_ranges:  # ranges measured to its UAVs (pairs sorted by run)
+                lo, hi = bounds[r], bounds[r + 1]
+                hit = lo + np.flatnonzero(to_bad[lo:hi])
+                if hit.size:
+                    noisy[hit] = attacks[r].ranges(t, noisy[hit], d.rng["adversary_noise"])
         n_heard = np.bincount(run_of * n + i, minlength=b).reshape(r_count, n)
         if lk.model == "linear":
             q = np.maximum(0.0, 1.0 - dist / lk.radius_m)
             arrived = np.ones(dist.shape, dtype=bool)
         else:
-            bounds = np.concatenate([[0], np.cumsum(per_run)])
             q = np.empty(dist.shape)
             arrived = np.empty(dist.shape, dtype=bool)
             for r, d in enumerate(draws):
