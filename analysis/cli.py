@@ -11,6 +11,7 @@ import argparse
 import os
 import sys
 from collections.abc import Sequence
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import pandas as pd
@@ -267,8 +268,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FgRefineError, OutputError) as exc:
         print(f"fg-refine: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenProcessPool:
+        print("fg-refine: error: a worker process died (out of memory?); finished chunks are "
+              "kept in --out/.chunks: rerun with --resume", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
-        print("fg-refine: interrupted; files already written are complete", file=sys.stderr)
+        print("fg-refine: interrupted; files already written are complete, finished chunks are "
+              "kept in --out/.chunks (rerun with --resume)", file=sys.stderr)
         return 130
     _say(args, "wrote " + ", ".join(str(p) for p in written))
     return 0

@@ -108,6 +108,8 @@ def plot_recovery(ax, runs_df: pd.DataFrame) -> None:
 
 def snapshot_figure(rows: pd.DataFrame, epoch: int | None = None) -> Figure:
     fig = Figure(figsize=(13, 4.4))
+    # fixed margins: a layout engine would draw every figure twice
+    fig.subplots_adjust(left=0.05, right=0.99, bottom=0.12, top=0.88, wspace=0.25)
     axes = fig.subplots(1, 3)
     shown = plot_snapshot(axes, rows, epoch)
     seed = int(rows["seed"].iloc[0])
@@ -117,6 +119,7 @@ def snapshot_figure(rows: pd.DataFrame, epoch: int | None = None) -> Figure:
 
 def ensemble_figure(epochs_df: pd.DataFrame, title: str = "") -> Figure:
     fig = Figure(figsize=(7, 4.4))
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.12, top=0.91)
     ax = fig.subplots()
     plot_ensemble(ax, epochs_df)
     ax.set_title(title or "Ensemble: honest UAVs, mean and P10-P90 over runs")
@@ -125,6 +128,7 @@ def ensemble_figure(epochs_df: pd.DataFrame, title: str = "") -> Figure:
 
 def sweep_figure(table: pd.DataFrame, title: str = "") -> Figure:
     fig = Figure(figsize=(7, 4.4))
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.12, top=0.91)
     ax = fig.subplots()
     plot_sweep(ax, table)
     ax.set_title(title or "Malicious sweep: final epoch, mean and P10-P90 over runs")
@@ -134,6 +138,7 @@ def sweep_figure(table: pd.DataFrame, title: str = "") -> Figure:
 def cold_start_figure(epochs_df: pd.DataFrame, runs_df: pd.DataFrame,
                       cold_epochs: int = 10) -> Figure:
     fig = Figure(figsize=(12, 4.4))
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.12, top=0.91, wspace=0.18)
     ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [2, 1]})
     plot_cold_start(ax1, epochs_df, cold_epochs)
     plot_recovery(ax2, runs_df)

@@ -61,5 +61,4 @@ def write_csv(frame: pd.DataFrame, path: str | Path) -> Path:
 
 def save_figure(fig, path: str | Path, fmt: str = "png") -> Path:
     """Save a matplotlib figure atomically in ``fmt`` (png, svg or pdf)."""
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=130,
-                                                      bbox_inches="tight"))
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=130))
