@@ -16,6 +16,7 @@ import logging
 import multiprocessing
 import os
 import pickle
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -237,19 +238,7 @@ class Runner:
             for k in pending:
                 finish(k, compute(tasks[k]))
         elif self.executor == "process":
-            if self._pool is None:
-                # One BLAS thread per worker: the workers are the parallelism (as Dask's nannies
-                # do). Spawned children read these at start; they are restored on close().
-                for name in _BLAS_THREADS:
-                    self._saved_env[name] = os.environ.get(name)
-                    os.environ.setdefault(name, "1")
-                self._pool = ProcessPoolExecutor(
-                    max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
-            futures = {self._pool.submit(compute, tasks[k]): k for k in pending}
-            while futures:
-                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    finish(futures.pop(fut), fut.result())
+            self._run_process(tasks, pending, finish)
         else:
             from dask.distributed import as_completed
             futures = self._client.map(compute, [tasks[k] for k in pending], pure=False)
@@ -257,6 +246,35 @@ class Runner:
             for fut in as_completed(futures):
                 finish(index[fut.key], fut.result())
         return results  # type: ignore[return-value]
+
+    def _run_process(self, tasks, pending, finish) -> None:
+        """``jobs`` processes share the chunks: this one and jobs - 1 spawned workers. The
+        calling process computes too, so the work starts at once while the workers are still
+        starting (spawning and importing numpy, pandas and gtsam takes most of a second)."""
+        queue = deque(pending)
+        workers = self.jobs - 1
+        if workers and self._pool is None:
+            # One BLAS thread per worker: the processes are the parallelism (as Dask's nannies
+            # do). Spawned children read these at start; they are restored on close().
+            for name in _BLAS_THREADS:
+                self._saved_env[name] = os.environ.get(name)
+                os.environ.setdefault(name, "1")
+            self._pool = ProcessPoolExecutor(max_workers=workers,
+                                             mp_context=multiprocessing.get_context("spawn"))
+        in_flight: dict = {}
+        while queue or in_flight:
+            while workers and queue and len(in_flight) < 2 * workers:
+                k = queue.popleft()
+                in_flight[self._pool.submit(compute, tasks[k])] = k
+            for fut in [f for f in in_flight if f.done()]:
+                finish(in_flight.pop(fut), fut.result())
+            if queue:
+                k = queue.popleft()
+                finish(k, compute(tasks[k]))
+            elif in_flight:
+                finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    finish(in_flight.pop(fut), fut.result())
 
 
 def run_tasks(tasks: Sequence[Task], executor: str = "serial", jobs: int = 1,

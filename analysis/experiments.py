@@ -45,8 +45,9 @@ class RunOptions:
     """How an experiment's runs are computed (none of it changes the numbers).
 
     backend : ``batch`` (vectorised, the default) or ``gtsam`` (one GTSAM graph per UAV).
-    executor, jobs, scheduler : ``serial``, ``process`` (a spawn pool of ``jobs`` workers) or
-        ``dask`` (``scheduler`` address, or a LocalCluster of ``jobs`` workers).
+    executor, jobs, scheduler : ``serial``, ``process`` (``jobs`` processes: this one and a spawn
+        pool of jobs - 1 workers) or ``dask`` (``scheduler`` address, or a LocalCluster of
+        ``jobs`` workers).
     chunk_runs : runs per chunk of work.
     cache_dir : persist every finished chunk there (None: keep nothing); ``resume`` reuses the
         chunks found there instead of starting afresh.
