@@ -117,22 +117,23 @@ def snapshot_figure(rows: pd.DataFrame, epoch: int | None = None) -> Figure:
     return fig
 
 
-def ensemble_figure(epochs_df: pd.DataFrame, title: str = "") -> Figure:
+def _one_axes_figure(plot, data, title: str) -> Figure:
     fig = Figure(figsize=(7, 4.4))
     fig.subplots_adjust(left=0.1, right=0.97, bottom=0.12, top=0.91)
     ax = fig.subplots()
-    plot_ensemble(ax, epochs_df)
-    ax.set_title(title or "Ensemble: honest UAVs, mean and P10-P90 over runs")
+    plot(ax, data)
+    ax.set_title(title)
     return fig
+
+
+def ensemble_figure(epochs_df: pd.DataFrame, title: str = "") -> Figure:
+    return _one_axes_figure(plot_ensemble, epochs_df,
+                            title or "Ensemble: honest UAVs, mean and P10-P90 over runs")
 
 
 def sweep_figure(table: pd.DataFrame, title: str = "") -> Figure:
-    fig = Figure(figsize=(7, 4.4))
-    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.12, top=0.91)
-    ax = fig.subplots()
-    plot_sweep(ax, table)
-    ax.set_title(title or "Malicious sweep: final epoch, mean and P10-P90 over runs")
-    return fig
+    return _one_axes_figure(plot_sweep, table,
+                            title or "Malicious sweep: final epoch, mean and P10-P90 over runs")
 
 
 def cold_start_figure(epochs_df: pd.DataFrame, runs_df: pd.DataFrame,

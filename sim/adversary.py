@@ -35,10 +35,13 @@ __all__ = ["ATTACK_MODELS", "make_attack", "Spoofing", "CovarianceLie", "RangeBi
            "Collusion", "Drift", "OnOff"]
 
 
+def _isotropic(sigma_m: float, n: int) -> np.ndarray:
+    """n covariances sigma_m^2 I (m^2)."""
+    return np.broadcast_to(sigma_m**2 * np.eye(3), (n, 3, 3)).copy()
+
+
 def _honest_report(truth: np.ndarray, sigma_m: float, rng: np.random.Generator):
-    pos = truth + rng.normal(0.0, sigma_m, truth.shape)
-    cov = np.broadcast_to(sigma_m**2 * np.eye(3), (truth.shape[0], 3, 3)).copy()
-    return pos, cov
+    return truth + rng.normal(0.0, sigma_m, truth.shape), _isotropic(sigma_m, truth.shape[0])
 
 
 class _Attack:
@@ -67,8 +70,7 @@ class CovarianceLie(_Attack):
 
     def broadcast(self, epoch, truth, malicious, rng):
         pos = truth + rng.uniform(-self.box_m, self.box_m, truth.shape)
-        cov = np.broadcast_to(self.claimed_sigma_m**2 * np.eye(3), (truth.shape[0], 3, 3))
-        return pos, cov.copy()
+        return pos, _isotropic(self.claimed_sigma_m, truth.shape[0])
 
 
 @dataclass
@@ -108,8 +110,7 @@ class Drift(_Attack):
         if self.directions is None:
             self.directions = draw / np.linalg.norm(draw, axis=1, keepdims=True)
         pos = truth + self.directions * self.rate_m * (epoch + 1)
-        cov = np.broadcast_to(self.report_sigma_m**2 * np.eye(3), (truth.shape[0], 3, 3))
-        return pos, cov.copy()
+        return pos, _isotropic(self.report_sigma_m, truth.shape[0])
 
 
 @dataclass

@@ -93,8 +93,7 @@ def test_killed_sweep_resumes_to_the_same_csvs(tmp_path):
     out = tmp_path / "killed"
     proc = fg(*common, "--out", str(out))
     chunks = out / ".chunks" / "malicious"
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
+    for _ in range(6000):  # poll for up to ~5 minutes
         if chunks.exists() and len(list(chunks.glob("chunk-*.pkl"))) >= 5:
             break
         time.sleep(0.05)
