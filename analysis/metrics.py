@@ -18,6 +18,10 @@ __all__ = [
     "better_share",
     "recovery_epochs",
     "final_epoch_errors",
+    "detection_by_epoch",
+    "first_detection_epochs",
+    "anees_by_epoch",
+    "efficiency_by_epoch",
 ]
 
 
@@ -102,3 +106,68 @@ def final_epoch_errors(rows: pd.DataFrame) -> pd.Series:
     last = rows["epoch"].max()
     final = rows[(rows["epoch"] == last) & rows["honest"]]
     return final.groupby("run", sort=True)["refined_err"].mean()
+
+
+def detection_by_epoch(rows: pd.DataFrame) -> pd.DataFrame:
+    """Per epoch, over all honest UAVs and runs: how the flagged set compares with the truly
+    malicious neighbours that selection kept.
+
+    precision = flagged malicious / flagged, recall = flagged malicious / malicious selected,
+    f1 = 2 P R / (P + R), false_flag_rate = flagged honest / honest selected (NaN where the
+    denominator is 0).
+    """
+    h = rows[rows["honest"]]
+    g = h.groupby("epoch", sort=True)[["n_flagged", "n_flagged_malicious", "n_selected",
+                                       "n_selected_malicious"]].sum()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = g["n_flagged_malicious"] / g["n_flagged"]
+        recall = g["n_flagged_malicious"] / g["n_selected_malicious"]
+        f1 = 2 * precision * recall / (precision + recall)
+        honest_sel = g["n_selected"] - g["n_selected_malicious"]
+        false_flags = (g["n_flagged"] - g["n_flagged_malicious"]) / honest_sel
+    out = pd.DataFrame({"precision": precision, "recall": recall, "f1": f1,
+                        "false_flag_rate": false_flags})
+    return out.replace([np.inf, -np.inf], np.nan).reset_index()
+
+
+def first_detection_epochs(rows: pd.DataFrame) -> pd.Series:
+    """Per run, the first epoch in which some honest UAV flags a truly malicious neighbour
+    (NaN if none ever does)."""
+    h = rows[rows["honest"]]
+    hits = h[h["n_flagged_malicious"] > 0].groupby("run")["epoch"].min()
+    return hits.reindex(sorted(rows["run"].unique())).astype(float)
+
+
+def anees_by_epoch(rows: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """Per epoch, the average NEES of the honest refined estimates and its two-sided chi-square
+    band: if the M estimates are consistent, M * ANEES ~ chi2(3 M), so ANEES lies in
+    [chi2.ppf(a/2, 3M) / M, chi2.ppf(1 - a/2, 3M) / M] with probability ``confidence``."""
+    from scipy.stats import chi2
+
+    h = rows[rows["honest"] & np.isfinite(rows["refined_nees"])]
+    g = h.groupby("epoch", sort=True)["refined_nees"]
+    count = g.count()
+    alpha = 1.0 - confidence
+    return pd.DataFrame({
+        "anees": g.mean(),
+        "low": chi2.ppf(alpha / 2, 3 * count) / count,
+        "high": chi2.ppf(1 - alpha / 2, 3 * count) / count,
+        "count": count,
+    }).reset_index()
+
+
+def efficiency_by_epoch(rows: pd.DataFrame) -> pd.DataFrame:
+    """Per epoch, the honest refined RMSE against the Cramer-Rao bound of the same problems
+    (rows whose bound is finite): rmse_m, crlb_m = sqrt(mean CRLB trace), their ratio, and the
+    same with neighbour position uncertainty (``*_nbunc``)."""
+    h = rows[rows["honest"]]
+    out = []
+    for epoch, part in h.groupby("epoch", sort=True):
+        fin = np.isfinite(part["crlb_trace_m2"]) & np.isfinite(part["crlb_nbunc_trace_m2"])
+        p = part[fin]
+        rmse = float(np.sqrt(np.mean(p["refined_err"] ** 2))) if len(p) else float("nan")
+        crlb = float(np.sqrt(p["crlb_trace_m2"].mean())) if len(p) else float("nan")
+        unc = float(np.sqrt(p["crlb_nbunc_trace_m2"].mean())) if len(p) else float("nan")
+        out.append((int(epoch), rmse, crlb, rmse / crlb, unc, rmse / unc, int(fin.sum())))
+    return pd.DataFrame(out, columns=["epoch", "rmse_m", "crlb_m", "ratio", "crlb_nbunc_m",
+                                      "ratio_nbunc", "count"])

@@ -55,6 +55,15 @@ COLUMNS = {
     "n_used": "neighbours with weight > 0 in the graph",
     "n_flagged": "selected neighbours flagged by trust",
     "n_flagged_malicious": "of those, truly malicious",
+    "n_selected": "neighbours kept by selection (checked by trust)",
+    "n_selected_malicious": "of those, truly malicious",
+    "refined_nees": "NEES (p^ - p)^T Sigma^-1 (p^ - p) of the refined state (chi-square, 3 dof "
+                    "if consistent)",
+    "crlb_trace_m2": "trace of the Cramer-Rao bound at the true geometry: the fix's true "
+                     "information plus the ranges to the selected honest neighbours, their "
+                     "positions exact (inf when that information is singular)",
+    "crlb_nbunc_trace_m2": "the same with each range variance grown by the neighbour's "
+                           "broadcast covariance on the line of sight, sigma^2 + u^T Sigma_j u",
 }
 _MODE_NAMES = np.array(["fix", "low_confidence", "loss", ""], dtype=object)
 
@@ -74,6 +83,36 @@ def _cov_diag(scale: np.ndarray, vertical: float) -> np.ndarray:
     cov[..., 0, 0] = cov[..., 1, 1] = scale**2
     cov[..., 2, 2] = (vertical * scale) ** 2
     return cov
+
+
+def _trace_inverse(info: np.ndarray) -> np.ndarray:
+    """trace(J^-1) per row; inf where J is singular (an unobservable direction)."""
+    eig = np.linalg.eigvalsh(info)
+    singular = eig[:, 0] <= 1e-12 * np.maximum(eig[:, -1], 1e-300)
+    return np.where(singular, np.inf, (1.0 / np.where(singular[:, None], 1.0, eig)).sum(axis=1))
+
+
+def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario):
+    """Cramer-Rao bounds (trace, m^2) of each UAV's problem at the true geometry.
+
+    J = Sigma_fix^-1 (if the fix exists; its true covariance) + sum_j u_j u_j^T / v_j over the
+    selected honest neighbours, u_j the unit vector j -> i at the true positions, v_j = sigma_j^2
+    (positions exact) or sigma_j^2 + u_j^T Sigma_j u_j (the neighbour's broadcast covariance).
+    """
+    b = truth.shape[0]
+    info = np.zeros((b, 3, 3))
+    if fix_available.any():
+        info[fix_available] = np.linalg.inv(fix_cov[fix_available])
+    diff = truth[:, None, :] - nb_truth
+    dist = np.sqrt(np.einsum("bkd,bkd->bk", diff, diff))
+    use = honest_sel & (dist > 0.0)
+    u = diff / np.where(use, dist, 1.0)[..., None]
+    var = range_sigma(dist, scenario) ** 2
+    proj = np.einsum("bki,bkij,bkj->bk", u, nb_cov, u)
+    outer = np.einsum("bki,bkj->bkij", u, u)
+    exact = info + np.einsum("bk,bkij->bij", np.where(use, 1.0 / var, 0.0), outer)
+    uncertain = info + np.einsum("bk,bkij->bij", np.where(use, 1.0 / (var + proj), 0.0), outer)
+    return _trace_inverse(exact), _trace_inverse(uncertain)
 
 
 def _check_seed(seed) -> int:
@@ -288,12 +327,14 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
             ref_pos, ref_cov, mode = step.position, step.covariance, step.mode
             n_used = step.n_used
             flagged_ids = np.where(step.flagged, step.selected, -1)
+            selected_ids = step.selected
         else:
             ref_pos = np.full((b, 3), np.nan)
             ref_cov = np.full((b, 3, 3), np.nan)
             mode = np.full(b, 3, dtype=np.int8)
             n_used = np.zeros(b, dtype=np.int64)
             flagged_ids = np.full((b, lk.max_neighbours), -1, dtype=np.int64)
+            selected_ids = np.full((b, lk.max_neighbours), -1, dtype=np.int64)
             bounds = np.concatenate([[0], np.cumsum(counts)])
             for k in np.flatnonzero(flat_honest):
                 lo, hi = bounds[k], bounds[k + 1]
@@ -309,6 +350,7 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
                 n_used[k] = len(st.state.used)
                 for slot_k, fid in enumerate(sorted(st.flagged)):
                     flagged_ids[k, slot_k] = fid
+                selected_ids[k, :len(st.selected)] = st.selected
 
         ref_pos = ref_pos.reshape(r_count, n, 3)
         ref_cov = ref_cov.reshape(r_count, n, 3, 3)
@@ -336,6 +378,20 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         o["n_used"][:] = np.where(h, n_used.reshape(r_count, n), np.nan)
         o["n_flagged"][:] = np.where(h, flagged_valid.sum(1).reshape(r_count, n), np.nan)
         o["n_flagged_malicious"][:] = np.where(h, flagged_bad.sum(1).reshape(r_count, n), np.nan)
+        sel_valid = selected_ids >= 0
+        sel = np.maximum(selected_ids, 0)
+        sel_bad = sel_valid & malicious[run_idx[:, None], sel]
+        o["n_selected"][:] = np.where(h, sel_valid.sum(1).reshape(r_count, n), np.nan)
+        o["n_selected_malicious"][:] = np.where(h, sel_bad.sum(1).reshape(r_count, n), np.nan)
+        err = (ref_pos - pos).reshape(b, 3)
+        safe_cov = np.where(flat_honest[:, None, None], ref_cov.reshape(b, 3, 3), np.eye(3))
+        nees = np.einsum("bi,bi->b", err, np.linalg.solve(safe_cov, err[..., None])[..., 0])
+        o["refined_nees"][:] = np.where(h, nees.reshape(r_count, n), np.nan)
+        crlb, crlb_unc = _crlb(pos.reshape(b, 3), flat_avail, flat_fix_cov,
+                               sel_valid & ~sel_bad, pos[run_idx[:, None], sel],
+                               broadcast_cov[run_idx[:, None], sel], scenario)
+        o["crlb_trace_m2"][:] = np.where(h, crlb.reshape(r_count, n), np.nan)
+        o["crlb_nbunc_trace_m2"][:] = np.where(h, crlb_unc.reshape(r_count, n), np.nan)
         broadcast_pos, broadcast_cov = new_pos, new_cov
 
     frame = pd.DataFrame({name: out[name].reshape(-1) for name in COLUMNS})

@@ -86,3 +86,60 @@ def test_spread_table_by_hand():
     assert (out.loc["b", "min"], out.loc["b", "max"]) == (2.0, 6.0)
     with pytest.raises(ValueError, match="at least two"):
         spread_table(reps[:1])
+
+
+def detection_rows():
+    # epoch 0: UAV 0 flags 2 of which 1 malicious, selected 4 (2 malicious); UAV 1 flags none,
+    # selected 2 (0 malicious). epoch 1: nobody flags, 1 malicious selected. UAV 2 malicious.
+    recs = [
+        dict(run=0, epoch=0, uav=0, honest=True, n_flagged=2, n_flagged_malicious=1,
+             n_selected=4, n_selected_malicious=2),
+        dict(run=0, epoch=0, uav=1, honest=True, n_flagged=0, n_flagged_malicious=0,
+             n_selected=2, n_selected_malicious=0),
+        dict(run=0, epoch=0, uav=2, honest=False, n_flagged=np.nan, n_flagged_malicious=np.nan,
+             n_selected=np.nan, n_selected_malicious=np.nan),
+        dict(run=0, epoch=1, uav=0, honest=True, n_flagged=0, n_flagged_malicious=0,
+             n_selected=3, n_selected_malicious=1),
+        dict(run=1, epoch=0, uav=0, honest=True, n_flagged=0, n_flagged_malicious=0,
+             n_selected=1, n_selected_malicious=0),
+    ]
+    return pd.DataFrame(recs)
+
+
+def test_detection_by_epoch_by_hand():
+    out = m.detection_by_epoch(detection_rows()).set_index("epoch")
+    assert out.loc[0, "precision"] == pytest.approx(0.5)       # 1 of 2 flags
+    assert out.loc[0, "recall"] == pytest.approx(0.5)          # 1 of 2 malicious selected
+    assert out.loc[0, "f1"] == pytest.approx(0.5)
+    assert out.loc[0, "false_flag_rate"] == pytest.approx(1 / 5)  # 1 honest flag of 5 honest
+    assert math.isnan(out.loc[1, "precision"]) and out.loc[1, "recall"] == 0.0
+
+
+def test_first_detection_epochs():
+    rows = detection_rows()
+    out = m.first_detection_epochs(rows)
+    assert out[0] == 0.0 and math.isnan(out[1])
+
+
+def test_anees_band_by_hand():
+    from scipy.stats import chi2
+    rows = pd.DataFrame({"epoch": [0, 0, 0, 1], "honest": [True, True, False, True],
+                         "refined_nees": [2.0, 4.0, 100.0, 3.0]})
+    out = m.anees_by_epoch(rows).set_index("epoch")
+    assert out.loc[0, "anees"] == 3.0 and out.loc[0, "count"] == 2
+    assert out.loc[0, "low"] == pytest.approx(chi2.ppf(0.025, 6) / 2)
+    assert out.loc[0, "high"] == pytest.approx(chi2.ppf(0.975, 6) / 2)
+    assert out.loc[0, "low"] < 3.0 < out.loc[0, "high"]
+
+
+def test_efficiency_by_hand():
+    rows = pd.DataFrame({"epoch": [0, 0, 0], "honest": [True, True, True],
+                         "refined_err": [3.0, 4.0, 100.0],
+                         "crlb_trace_m2": [4.0, 16.0, np.inf],
+                         "crlb_nbunc_trace_m2": [9.0, 16.0, np.inf]})
+    out = m.efficiency_by_epoch(rows).iloc[0]
+    assert out["count"] == 2                                   # the infinite bound is left out
+    assert out["rmse_m"] == pytest.approx(np.sqrt(12.5))
+    assert out["crlb_m"] == pytest.approx(np.sqrt(10.0))
+    assert out["crlb_nbunc_m"] == pytest.approx(np.sqrt(12.5))
+    assert out["ratio_nbunc"] == pytest.approx(1.0)

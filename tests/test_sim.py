@@ -139,3 +139,34 @@ def test_bad_run_arguments():
         sim.run(sim.Scenario.paper(), -1)
     with pytest.raises(fr.FgRefineError, match="scenario must be a sim.Scenario"):
         sim.run({"world": {}}, 1)
+
+
+def test_nees_and_crlb_columns_behave():
+    """NEES is non-negative, the bound is finite where the problem is observable and infinite
+    where it is not, and neighbour uncertainty never tightens it."""
+    s = sim.Scenario.paper().with_(adversary={"fraction": 0.0}, world={"epochs": 12})
+    rows = sim.run(s, 21, backend="gtsam")
+    h = rows[rows["honest"]]
+    assert (h["refined_nees"] >= 0).all()
+    assert (h["n_selected"] <= 6).all() and (h["n_selected_malicious"] == 0).all()
+    with_fix = h[h["fix_available"] & (h["n_selected"] > 0)]
+    assert np.isfinite(with_fix["crlb_trace_m2"]).all()
+    # without a fix and with fewer than 3 neighbours the bound is infinite (unobservable)
+    blind = h[~h["fix_available"] & (h["n_selected"] < 3)]
+    assert np.isinf(blind["crlb_trace_m2"]).all()
+    assert (h["crlb_nbunc_trace_m2"] >= h["crlb_trace_m2"] - 1e-9).all()
+
+
+def test_crlb_of_a_single_uav_by_hand():
+    from sim.run import _crlb
+    truth = np.array([[0.0, 0.0, 0.0]])
+    fix_cov = np.diag([4.0, 4.0, 9.0])[None]
+    nb = np.array([[[10.0, 0.0, 0.0], [0.0, 10.0, 0.0]]])
+    nb_cov = np.repeat(np.diag([1.0, 1.0, 1.0])[None, None], 2, axis=1)
+    exact, unc = _crlb(truth, np.array([True]), fix_cov, np.array([[True, True]]), nb, nb_cov,
+                       sim.Scenario.paper())
+    var = (0.5 + 0.02 * 10.0) ** 2  # sigma_d at 10 m
+    expected = 1 / (1 / 4 + 1 / var) * 2 + 9.0
+    assert exact[0] == pytest.approx(expected)
+    expected_unc = 1 / (1 / 4 + 1 / (var + 1.0)) * 2 + 9.0
+    assert unc[0] == pytest.approx(expected_unc)
