@@ -28,7 +28,7 @@ import numpy as np
 from .config import RefineConfig
 from .errors import FgRefineError
 from .graph import COST_RTOL, MAX_HALVINGS
-from .refine import check_neighbours
+from .refine import check_neighbours, inflate_neighbours
 from .types import Neighbour, Prior, RefinedState
 
 __all__ = ["BatchProblems", "BatchResult", "pack", "solve_batch", "refine_batch"]
@@ -256,7 +256,10 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None,
     b = pb.prior_position.shape[0]
     eye = np.eye(3)
     cov_in = pb.prior_covariance + config.prior_jitter_m2 * eye
-    info = np.linalg.inv(cov_in)
+    try:
+        info = np.linalg.inv(cov_in)
+    except np.linalg.LinAlgError:  # a prior so weak it is numerically singular (long outages)
+        info = _inverse(cov_in, 0.0)
     info = 0.5 * (info + np.swapaxes(info, 1, 2))
     damping = config.damping
 
@@ -363,14 +366,20 @@ def refine_batch(priors: Sequence[Prior], neighbour_lists: Sequence[Sequence[Nei
     """``refine_uav`` for many UAVs at once, through the batched solver."""
     lists = [check_neighbours(nbs, f"neighbour_lists[{i}]")
              for i, nbs in enumerate(neighbour_lists)]
-    res = solve_batch(pack(priors, lists), config)
+    inflate = config is not None and config.neighbour_uncertainty == "inflate"
+    extra = config.unreported_variance_m2 if inflate else 0.0
+    problems = pack(priors, [inflate_neighbours(p.position, [nb for nb in nbs if nb.weight > 0],
+                                                extra)
+                             if inflate else nbs for p, nbs in zip(priors, lists, strict=True)])
+    res = solve_batch(problems, config)
     out = []
     for i, nbs in enumerate(lists):
         pos = res.position[i].copy()
         cov = res.covariance[i].copy()
         pos.flags.writeable = False
         cov.flags.writeable = False
-        used = tuple(nb.id for k, nb in enumerate(nbs) if res.used[i, k])
+        kept = [nb for nb in nbs if nb.weight > 0] if inflate else nbs
+        used = tuple(nb.id for k, nb in enumerate(kept) if res.used[i, k])
         out.append(RefinedState(pos, cov, int(res.iterations[i]), bool(res.converged[i]), used,
                                 float(res.cost[i])))
     return out

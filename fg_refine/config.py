@@ -14,7 +14,8 @@ from dataclasses import dataclass, field, fields, replace
 from . import _validation as v
 from .errors import FgRefineError
 
-__all__ = ["KERNELS", "COVARIANCE_RULES", "RefineConfig", "TrustConfig", "NodeConfig"]
+__all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
+           "RefineConfig", "TrustConfig", "NodeConfig"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851}
@@ -23,6 +24,16 @@ KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.38
 #: (Algorithm 1 line 13, the published rule). ``marginal``: Sigma^ = H(p^)^-1, the marginal
 #: covariance of x at the returned estimate (neighbour positions held fixed), no damping.
 COVARIANCE_RULES = ("damped", "marginal")
+
+#: How a neighbour's own uncertainty enters its range factor (RefineConfig.neighbour_uncertainty).
+NEIGHBOUR_UNCERTAINTY = ("exact", "inflate")
+
+#: How Algorithm 3 normalises a range residual (TrustConfig.residual_scale). ``range``
+#: (published): eps = |r| / sigma_d. ``full``: eps = |r| / sqrt(sigma_d^2 + u^T (Sigma_j +
+#: Sigma_ref) u), counting the neighbour's reported covariance and the uncertainty of the
+#: reference position itself (the prior of Algorithm 2), so that a weak own fix does not make
+#: honest neighbours look inconsistent.
+RESIDUAL_SCALES = ("range", "full")
 
 
 class _Validated:
@@ -58,6 +69,12 @@ class RefineConfig(_Validated):
         last finite one (False, the published rule).
     line_search : halve a Gauss-Newton step until the cost does not increase (backtracking), so
         weak, flat priors cannot make the iteration oscillate. The published step has none.
+    neighbour_uncertainty : ``exact`` (published): a neighbour's reported position is taken as
+        exact. ``inflate``: its reported covariance Sigma_j, projected on the line of sight u
+        (from the neighbour to the prior mean), is added to the range variance:
+        sigma'^2 = sigma_d^2 + u^T Sigma_j u.
+    unreported_variance_m2 : for ``inflate``, the variance added for a neighbour that reports no
+        covariance (0: it stays exact, which favours exactly the neighbours that say least).
     """
 
     max_iterations: int = 20
@@ -70,6 +87,8 @@ class RefineConfig(_Validated):
     coincident_tol_m: float = 1e-8
     keep_best: bool = True
     line_search: bool = True
+    neighbour_uncertainty: str = "exact"
+    unreported_variance_m2: float = 0.0
 
     def __post_init__(self) -> None:
         v.integer("RefineConfig.max_iterations", self.max_iterations, low=1)
@@ -81,6 +100,9 @@ class RefineConfig(_Validated):
             v.real("RefineConfig.kernel_param", self.kernel_param, low=0.0, low_open=True)
         v.choice("RefineConfig.covariance_rule", self.covariance_rule, COVARIANCE_RULES)
         v.real("RefineConfig.coincident_tol_m", self.coincident_tol_m, low=0.0, low_open=True)
+        v.choice("RefineConfig.neighbour_uncertainty", self.neighbour_uncertainty,
+                 NEIGHBOUR_UNCERTAINTY)
+        v.real("RefineConfig.unreported_variance_m2", self.unreported_variance_m2, low=0.0)
         for name in ("keep_best", "line_search"):
             if not isinstance(getattr(self, name), bool):
                 raise FgRefineError(
@@ -113,6 +135,7 @@ class TrustConfig(_Validated):
     eta : the EMA memory in [0, 1): sbar(t) = eta sbar(t-1) + (1 - eta) s(t).
     s_min : flag a neighbour while sbar < s_min, in [0, 1].
     initial : sbar before a neighbour's first check, in [0, 1].
+    residual_scale : ``range`` (published) or ``full`` (see RESIDUAL_SCALES).
     """
 
     enabled: bool = True
@@ -120,8 +143,10 @@ class TrustConfig(_Validated):
     eta: float = 0.8
     s_min: float = 0.2
     initial: float = 0.8
+    residual_scale: str = "range"
 
     def __post_init__(self) -> None:
+        v.choice("TrustConfig.residual_scale", self.residual_scale, RESIDUAL_SCALES)
         if not isinstance(self.enabled, bool):
             raise FgRefineError(f"TrustConfig.enabled must be a bool, got {self.enabled!r}")
         v.real("TrustConfig.lam", self.lam, low=0.0, low_open=True)
@@ -153,6 +178,11 @@ class NodeConfig(_Validated):
     no_neighbour_rule : what an epoch with no neighbour left yields. ``prior``: the bootstrapped
         prior of Algorithm 2, unrefined. ``fix_or_previous`` (published): the raw fix and its
         covariance if there is one, else the previous refined state, not inflated.
+    loss_prior : the prior when the fix is missing. ``scale`` (published): the previous refined
+        covariance times gamma_loss. ``motion``: the previous covariance grown by how far the UAV
+        may have moved since, Sigma + (loss_speed_mps * dt)^2 I, with dt the time since the last
+        step (``now`` differences; ``default_dt_s`` when unknown).
+    loss_speed_mps, default_dt_s : for ``motion`` (m/s, s; > 0).
     """
 
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -164,6 +194,9 @@ class NodeConfig(_Validated):
     max_neighbours: int = 6
     min_quality: float = 0.0
     no_neighbour_rule: str = "prior"
+    loss_prior: str = "scale"
+    loss_speed_mps: float = 3.0
+    default_dt_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.refine, RefineConfig):
@@ -179,6 +212,9 @@ class NodeConfig(_Validated):
         v.real("NodeConfig.min_quality", self.min_quality, low=0.0, high=1.0)
         v.choice("NodeConfig.no_neighbour_rule", self.no_neighbour_rule,
                  ("prior", "fix_or_previous"))
+        v.choice("NodeConfig.loss_prior", self.loss_prior, ("scale", "motion"))
+        v.real("NodeConfig.loss_speed_mps", self.loss_speed_mps, low=0.0, low_open=True)
+        v.real("NodeConfig.default_dt_s", self.default_dt_s, low=0.0, low_open=True)
 
     @classmethod
     def paper(cls) -> NodeConfig:

@@ -82,14 +82,19 @@ class UavNode:
         self.config = config
         self.trust = TrustTracker(config.trust)
         self._state = _as_state("initial", initial)
+        self._last_now: float | None = None
 
     @property
     def state(self) -> RefinedState | None:
         """The last refined state (or the initial one before the first step)."""
         return self._state
 
-    def bootstrap_prior(self, fix: Prior | None) -> tuple[Prior, str]:
-        """Algorithm 2, lines 1-5: the prior for this epoch and the mode that produced it."""
+    def bootstrap_prior(self, fix: Prior | None, dt_s: float | None = None) -> tuple[Prior, str]:
+        """Algorithm 2, lines 1-5: the prior for this epoch and the mode that produced it.
+
+        ``dt_s``: seconds since the previous state (for ``loss_prior = "motion"``; None takes
+        ``default_dt_s``).
+        """
         cfg = self.config
         if fix is None:
             if self._state is None:
@@ -98,6 +103,9 @@ class UavNode:
                     "node an initial state (UavNode(config, initial=Prior(...)))"
                 )
             prev = self._state
+            if cfg.loss_prior == "motion":
+                reach = cfg.loss_speed_mps * (cfg.default_dt_s if dt_s is None else dt_s)
+                return Prior(prev.position, prev.covariance + reach * reach * np.eye(3)), "loss"
             return Prior(prev.position, cfg.gamma_loss * prev.covariance), "loss"
         if not isinstance(fix, Prior):
             raise FgRefineError(f"fix must be a Prior or None, got {fix!r}")
@@ -119,7 +127,10 @@ class UavNode:
         items = check_neighbours(neighbours)
         if now is not None:
             now = v.real("now", now)
-        prior, mode = self.bootstrap_prior(fix)
+        dt = now - self._last_now if (now is not None and self._last_now is not None) else None
+        if now is not None:
+            self._last_now = now
+        prior, mode = self.bootstrap_prior(fix, dt)
         selected = select_neighbours(
             items, cfg.max_neighbours, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
         )
@@ -132,7 +143,7 @@ class UavNode:
             self._state = state
             return NodeStep(state, {}, frozenset(), prior, mode, ())
         reference = fix.position if fix is not None else self._state.position
-        update = self.trust.update(reference, selected)
+        update = self.trust.update(reference, selected, prior.covariance)
         weighted = [nb.with_weight(update.weights[nb.id]) for nb in selected]
         state = refine_uav(prior, weighted, cfg.refine)
         self._state = state

@@ -2,14 +2,48 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
+
+import numpy as np
 
 from .config import RefineConfig
 from .errors import FgRefineError
 from .graph import solve
 from .types import Neighbour, Prior, RefinedState
 
-__all__ = ["refine_uav", "check_neighbours"]
+__all__ = ["refine_uav", "check_neighbours", "line_of_sight_variance", "inflate_neighbours"]
+
+
+def line_of_sight_variance(origin, position, covariance) -> float:
+    """u^T Sigma u (m^2) for u the unit vector from ``position`` to ``origin``; trace / 3 when
+    the two coincide (no direction)."""
+    d = np.asarray(origin, dtype=float) - position
+    n = math.sqrt(float(d @ d))
+    if n == 0.0:
+        return float(np.trace(covariance)) / 3.0
+    u = d / n
+    return float(u @ covariance @ u)
+
+
+def inflate_neighbours(origin, neighbours: list[Neighbour],
+                       unreported_variance_m2: float = 0.0) -> list[Neighbour]:
+    """Each neighbour's range sigma grown by its reported covariance on the line of sight from
+    ``origin``: sigma' = sqrt(sigma_d^2 + u^T Sigma_j u); a neighbour that reports none gets
+    ``unreported_variance_m2`` instead."""
+    out = []
+    for nb in neighbours:
+        if nb.covariance is None:
+            if unreported_variance_m2 == 0.0:
+                out.append(nb)
+                continue
+            extra = unreported_variance_m2
+        else:
+            extra = line_of_sight_variance(origin, nb.position, nb.covariance)
+        var = nb.range_sigma**2 + extra
+        out.append(Neighbour(nb.id, nb.position, nb.range, math.sqrt(var), nb.weight,
+                             nb.covariance, nb.stamp))
+    return out
 
 
 def check_neighbours(neighbours: Iterable[Neighbour], name: str = "neighbours") -> list[Neighbour]:
@@ -65,4 +99,6 @@ def refine_uav(
     active = [nb for nb in check_neighbours(neighbours) if nb.weight > 0.0]
     if not active and config.covariance_rule == "marginal":
         return RefinedState(prior.position, prior.covariance, 0, True, (), 0.0)
+    if config.neighbour_uncertainty == "inflate":
+        active = inflate_neighbours(prior.position, active, config.unreported_variance_m2)
     return solve(prior, active, config)

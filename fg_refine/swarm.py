@@ -28,7 +28,8 @@ class Candidates:
     """The messages heard by each of B UAVs, padded to C columns.
 
     ids (B, C) int64, -1 for padding; position (B, C, 3) m; range (B, C) m; sigma (B, C) m;
-    quality (B, C) in [0, 1] (q_ij); stamp (B, C) s, NaN where unknown.
+    quality (B, C) in [0, 1] (q_ij); stamp (B, C) s, NaN where unknown; covariance (B, C, 3, 3)
+    m^2, the reported covariances, NaN where none was reported (None: nobody reported one).
     """
 
     ids: np.ndarray
@@ -37,6 +38,7 @@ class Candidates:
     sigma: np.ndarray
     quality: np.ndarray
     stamp: np.ndarray
+    covariance: np.ndarray | None = None
 
 
 @dataclass
@@ -87,6 +89,16 @@ class _PairStore:
         return int(self.keys.size)
 
 
+def _los_variance(origin: np.ndarray, position: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """u^T Sigma u per (row, column), u from ``position`` (B, K, 3) to ``origin`` (B, 3);
+    trace / 3 where they coincide (as refine.line_of_sight_variance)."""
+    d = origin[:, None, :] - position
+    n = np.sqrt(np.einsum("bkd,bkd->bk", d, d))
+    u = d / np.where(n > 0.0, n, 1.0)[..., None]
+    proj = np.einsum("bki,bkij,bkj->bk", u, cov, u)
+    return np.where(n > 0.0, proj, np.trace(cov, axis1=-2, axis2=-1) / 3.0)
+
+
 class SwarmNodes:
     """B per-UAV nodes with one configuration, stepped together.
 
@@ -111,8 +123,10 @@ class SwarmNodes:
                                 f"{self.covariance.shape}")
         self.id_space = int(id_space)
         self.trust = _PairStore(config.trust.initial)
+        self._last_now: float | None = None
 
-    def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence):
+    def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
+                  dt_s: float | None = None):
         """Algorithm 2 for all rows: prior mean (B, 3), covariance (B, 3, 3), mode codes (B,)."""
         cfg = self.config
         trace = np.trace(fix_covariance, axis1=1, axis2=2)
@@ -121,6 +135,12 @@ class SwarmNodes:
         mode = np.where(loss, MODE_CODES["loss"], np.where(low, MODE_CODES["low_confidence"],
                                                            MODE_CODES["fix"]))
         pos = np.where(loss[:, None], self.position, fix_position)
+        if cfg.loss_prior == "motion":
+            reach = cfg.loss_speed_mps * (cfg.default_dt_s if dt_s is None else dt_s)
+            lost = self.covariance + reach * reach * np.eye(3)
+            cov = np.where(loss[:, None, None], lost,
+                           fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None])
+            return pos, cov, mode
         scale = np.where(loss, cfg.gamma_loss, np.where(low, cfg.gamma_boot, 1.0))
         base = np.where(loss[:, None, None], self.covariance, fix_covariance)
         return pos, base * scale[:, None, None], mode
@@ -133,8 +153,12 @@ class SwarmNodes:
         cfg = self.config
         b = self.position.shape[0]
         fix_available = np.asarray(fix_available, dtype=bool)
+        dt = now - self._last_now if (now is not None and self._last_now is not None) else None
+        if now is not None:
+            self._last_now = now
         prior_pos, prior_cov, mode = self.bootstrap(fix_available, fix_position, fix_covariance,
-                                                    np.asarray(fix_low_confidence, dtype=bool))
+                                                    np.asarray(fix_low_confidence, dtype=bool),
+                                                    dt)
 
         # Selection: fresh, good enough, the best n by quality (ties by id).
         valid = cand.ids >= 0
@@ -154,13 +178,26 @@ class SwarmNodes:
         sel_sigma = cand.sigma[rows, take]
         sel_q = cand.quality[rows, take]
         has_nb = sel_valid.any(axis=1)
+        if cand.covariance is not None:
+            sel_cov = cand.covariance[rows, take]
+            has_cov = sel_valid & np.isfinite(sel_cov[..., 0, 0])
+            sel_cov = np.where(has_cov[..., None, None], sel_cov, 0.0)
+        else:
+            sel_cov = None
 
         # Trust (Algorithm 3) against the fix, else the previous refined position.
         ref = np.where(fix_available[:, None], fix_position, self.position)
         diff = ref[:, None, :] - sel_pos
         dist = np.sqrt(np.einsum("bkd,bkd->bk", diff, diff))
-        eps = np.abs(dist - sel_range) / np.where(sel_valid, sel_sigma, 1.0)
         tc = cfg.trust
+        scale = np.where(sel_valid, sel_sigma, 1.0)
+        if tc.residual_scale == "full":
+            var = scale**2 + _los_variance(ref, sel_pos, np.broadcast_to(
+                prior_cov[:, None], sel_pos.shape + (3,)))
+            if sel_cov is not None:
+                var += _los_variance(ref, sel_pos, sel_cov)
+            scale = np.sqrt(np.maximum(var, 0.0))
+        eps = np.abs(dist - sel_range) / scale
         if tc.enabled:
             score = np.exp(-eps * eps / (2.0 * tc.lam * tc.lam))
             keys = (rows * self.id_space + sel_ids)[sel_valid]
@@ -181,10 +218,15 @@ class SwarmNodes:
         converged = np.ones(b, dtype=bool)
         n_used = np.zeros(b, dtype=np.int64)
         solve = np.flatnonzero(has_nb)
+        solve_sigma = np.where(sel_valid, sel_sigma, 1.0)
+        if cfg.refine.neighbour_uncertainty == "inflate":
+            extra = np.full(solve_sigma.shape, cfg.refine.unreported_variance_m2)
+            if sel_cov is not None:
+                extra = np.where(has_cov, _los_variance(prior_pos, sel_pos, sel_cov), extra)
+            solve_sigma = np.sqrt(solve_sigma**2 + np.maximum(extra, 0.0))
         if solve.size:
             res = solve_batch(BatchProblems(prior_pos[solve], prior_cov[solve], sel_pos[solve],
-                                            sel_range[solve], np.where(sel_valid, sel_sigma,
-                                                                       1.0)[solve],
+                                            sel_range[solve], solve_sigma[solve],
                                             weight[solve]), cfg.refine, with_cost=False)
             position[solve] = res.position
             covariance[solve] = res.covariance

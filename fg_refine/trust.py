@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from . import _validation as v
 from .config import TrustConfig
 from .errors import FgRefineError
-from .refine import check_neighbours
+from .refine import check_neighbours, line_of_sight_variance
 from .types import Neighbour, NeighbourId
 
 __all__ = ["TrustTracker", "TrustUpdate"]
@@ -73,9 +73,19 @@ class TrustTracker:
         else:
             self._sbar.pop(neighbour_id, None)
 
-    def update(self, reference: Iterable[float], neighbours: Iterable[Neighbour]) -> TrustUpdate:
-        """Check every neighbour against ``reference`` (metres), update sbar, return omega and F."""
+    def update(self, reference: Iterable[float], neighbours: Iterable[Neighbour],
+               reference_covariance=None) -> TrustUpdate:
+        """Check every neighbour against ``reference`` (metres), update sbar, return omega and F.
+
+        ``reference_covariance`` (m^2): the uncertainty of the reference, used by
+        ``residual_scale = "full"`` (ignored by ``range``).
+        """
         ref = v.position3("reference", reference)
+        full = self.config.residual_scale == "full"
+        if full and reference_covariance is not None:
+            ref_cov = v.covariance3("reference_covariance", reference_covariance)
+        else:
+            ref_cov = None
         items = check_neighbours(neighbours)
         cfg = self.config
         two_lam_sq = 2.0 * cfg.lam * cfg.lam
@@ -86,7 +96,15 @@ class TrustTracker:
         flagged: set[NeighbourId] = set()
         for nb in items:
             diff = ref - nb.position
-            eps = abs(math.sqrt(float(diff @ diff)) - nb.range) / nb.range_sigma
+            scale = nb.range_sigma
+            if full:
+                var = nb.range_sigma**2
+                if nb.covariance is not None:
+                    var += line_of_sight_variance(ref, nb.position, nb.covariance)
+                if ref_cov is not None:
+                    var += line_of_sight_variance(ref, nb.position, ref_cov)
+                scale = math.sqrt(max(var, 0.0))
+            eps = abs(math.sqrt(float(diff @ diff)) - nb.range) / scale
             s = math.exp(-eps * eps / two_lam_sq)
             residuals[nb.id] = eps
             scores[nb.id] = s

@@ -70,11 +70,26 @@ _MODE_NAMES = np.array(["fix", "low_confidence", "loss", ""], dtype=object)
 
 def node_config(scenario: Scenario) -> fr.NodeConfig:
     """The NodeConfig every honest UAV runs: the preset, trust on or off, the scenario's links."""
-    base = fr.NodeConfig.paper() if scenario.refine.preset == "paper" else fr.NodeConfig()
-    trust = base.trust if scenario.refine.trust else base.trust.replace(enabled=False)
+    rf = scenario.refine
+    base = fr.NodeConfig.paper() if rf.preset == "paper" else fr.NodeConfig()
+    trust = base.trust if rf.trust else base.trust.replace(enabled=False)
+    if rf.residual_scale:
+        trust = trust.replace(residual_scale=rf.residual_scale)
+    refine = base.refine
+    if rf.kernel:
+        refine = refine.replace(kernel=rf.kernel)
+    if rf.neighbour_uncertainty:
+        refine = refine.replace(neighbour_uncertainty=rf.neighbour_uncertainty)
+    if rf.unreported_variance_m2 >= 0:
+        refine = refine.replace(unreported_variance_m2=float(rf.unreported_variance_m2))
     links = scenario.links
-    return base.replace(trust=trust, max_neighbours=links.max_neighbours,
-                        min_quality=links.min_quality, max_age_s=links.max_age_s)
+    extra = {}
+    if rf.loss_prior:
+        extra = {"loss_prior": rf.loss_prior,
+                 "loss_speed_mps": scenario.motion.speed_clip_mps,  # per axis
+                 "default_dt_s": scenario.world.dt_s}
+    return base.replace(refine=refine, trust=trust, max_neighbours=links.max_neighbours,
+                        min_quality=links.min_quality, max_age_s=links.max_age_s, **extra)
 
 
 def _cov_diag(scale: np.ndarray, vertical: float) -> np.ndarray:
@@ -321,9 +336,11 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
             c_q = np.zeros((b, width))
             c_q[recv, slot] = q_m
             c_stamp = np.full((b, width), stamp)
+            c_cov = np.full((b, width, 3, 3), np.nan)
+            c_cov[recv, slot] = np.where(no_cov[:, None, None], np.nan, rep_cov)
             # malicious rows have no candidates: they are "lonely" and cost nothing
             step = swarm.step(flat_avail, flat_fix_pos, flat_fix_cov, low,
-                              Candidates(ids, c_pos, c_rng, c_sig, c_q, c_stamp), now=now)
+                              Candidates(ids, c_pos, c_rng, c_sig, c_q, c_stamp, c_cov), now=now)
             ref_pos, ref_cov, mode = step.position, step.covariance, step.mode
             n_used = step.n_used
             flagged_ids = np.where(step.flagged, step.selected, -1)
@@ -385,7 +402,11 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         o["n_selected_malicious"][:] = np.where(h, sel_bad.sum(1).reshape(r_count, n), np.nan)
         err = (ref_pos - pos).reshape(b, 3)
         safe_cov = np.where(flat_honest[:, None, None], ref_cov.reshape(b, 3, 3), np.eye(3))
-        nees = np.einsum("bi,bi->b", err, np.linalg.solve(safe_cov, err[..., None])[..., 0])
+        try:
+            whitened = np.linalg.solve(safe_cov, err[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # a numerically singular covariance somewhere
+            whitened = np.einsum("bij,bj->bi", np.linalg.pinv(safe_cov), err)
+        nees = np.einsum("bi,bi->b", err, whitened)
         o["refined_nees"][:] = np.where(h, nees.reshape(r_count, n), np.nan)
         crlb, crlb_unc = _crlb(pos.reshape(b, 3), flat_avail, flat_fix_cov,
                                sel_valid & ~sel_bad, pos[run_idx[:, None], sel],

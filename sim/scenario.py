@@ -220,14 +220,37 @@ class Adversary:
 @dataclass(frozen=True)
 class Refine:
     """The estimator every UAV runs: ``preset`` (``paper`` or ``default``) and whether trust
-    (Algorithm 3) is on; ``trust = false`` is the "no trust" arm (omega = q)."""
+    (Algorithm 3) is on; ``trust = false`` is the "no trust" arm (omega = q). The other keys,
+    when given, override the preset's value of the same fg_refine option: ``kernel``
+    (RefineConfig.kernel), ``neighbour_uncertainty`` (RefineConfig), ``residual_scale``
+    (TrustConfig), ``loss_prior`` (NodeConfig; the motion model uses the scenario's
+    ``motion.speed_clip_mps`` as the speed), ``unreported_variance_m2`` (RefineConfig; -1 leaves
+    the preset's)."""
 
     preset: str = "paper"
     trust: bool = True
+    kernel: str = ""
+    neighbour_uncertainty: str = ""
+    residual_scale: str = ""
+    loss_prior: str = ""
+    unreported_variance_m2: float = -1.0
 
     def __post_init__(self) -> None:
+        from fg_refine.config import KERNELS, NEIGHBOUR_UNCERTAINTY, RESIDUAL_SCALES
+
+        _check(isinstance(self.unreported_variance_m2, float | int)
+               and not isinstance(self.unreported_variance_m2, bool)
+               and (self.unreported_variance_m2 >= 0 or self.unreported_variance_m2 == -1.0),
+               "refine.unreported_variance_m2", self.unreported_variance_m2,
+               ">= 0 (or left out for the preset's)")
         _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
         _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
+        for key, options in (("kernel", KERNELS), ("neighbour_uncertainty", NEIGHBOUR_UNCERTAINTY),
+                             ("residual_scale", RESIDUAL_SCALES),
+                             ("loss_prior", ("scale", "motion"))):
+            value = getattr(self, key)
+            _check(value == "" or value in options, f"refine.{key}", value,
+                   "one of " + ", ".join(options) + " (or left out for the preset's)")
 
 
 _SECTIONS = {"world": World, "motion": Motion, "fixes": Fixes, "links": Links,

@@ -110,7 +110,9 @@ def test_swarm_nodes_match_uav_nodes_over_epochs():
     b, c, epochs = 40, 7, 12
     for config in (fr.NodeConfig.paper(), fr.NodeConfig(), fr.NodeConfig(
             trust=fr.TrustConfig(enabled=False), no_neighbour_rule="prior", max_neighbours=3,
-            min_quality=0.3, sigma_max_m2=40.0)):
+            min_quality=0.3, sigma_max_m2=40.0), fr.NodeConfig(
+            refine=fr.RefineConfig(neighbour_uncertainty="inflate"),
+            trust=fr.TrustConfig(residual_scale="full"))):
         truth = rng.uniform(0, 40, (b, 3))
         init_cov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
         init = truth + rng.normal(0, 2, (b, 3))
@@ -133,10 +135,15 @@ def test_swarm_nodes_match_uav_nodes_over_epochs():
             sig = 0.5 + 0.02 * d
             q = rng.uniform(0, 1, (b, c))
             stamp = np.where(rng.random((b, c)) < 0.1, t - 5.0, t - 1.0)
-            out = swarm.step(avail, fpos, fcov, low, Candidates(ids, pos, rng_m, sig, q, stamp),
-                             now=float(t))
+            a = rng.normal(size=(b, c, 3, 3))
+            ccov = np.einsum("bkij,bklj->bkil", a, a) + 0.1 * np.eye(3)
+            reported = rng.random((b, c)) < 0.7
+            ccov_in = np.where(reported[..., None, None], ccov, np.nan)
+            out = swarm.step(avail, fpos, fcov, low,
+                             Candidates(ids, pos, rng_m, sig, q, stamp, ccov_in), now=float(t))
             for k in range(b):
                 nbs = [fr.Neighbour(int(ids[k, m]), pos[k, m], rng_m[k, m], sig[k, m], q[k, m],
+                                    covariance=ccov[k, m] if reported[k, m] else None,
                                     stamp=stamp[k, m]) for m in range(count[k])]
                 fix = fr.Prior(fpos[k], fcov[k], bool(low[k])) if avail[k] else None
                 ref = nodes[k].step(fix, nbs, now=float(t))
@@ -149,10 +156,12 @@ def test_swarm_nodes_match_uav_nodes_over_epochs():
                     if i >= 0:
                         assert w == pytest.approx(ref.weights[int(i)], rel=1e-6, abs=1e-12)
                 assert out.n_used[k] == len(ref.state.used)
-                # unconverged default solves drift apart by up to a few micrometres (see above)
+                # unconverged default solves drift apart by up to a few micrometres (see above);
+                # after repeated losses (covariance x 200 each) the prior is so weak that such
+                # drifts move the covariance of the unobserved direction by up to 1e-3 relative
                 np.testing.assert_allclose(out.position[k], ref.state.position, atol=1e-4)
-                np.testing.assert_allclose(out.covariance[k], ref.state.covariance,
-                                           rtol=1e-4, atol=1e-7)
+                np.testing.assert_allclose(out.covariance[k], ref.state.covariance, rtol=1e-3,
+                                           atol=1e-7 * np.abs(ref.state.covariance).max())
 
 
 @pytest.mark.parametrize("preset", ["paper", "default"])

@@ -117,3 +117,15 @@ def test_state_persists_between_steps():
     second = node.step(None, nbs)
     np.testing.assert_array_equal(second.prior.position, first.state.position)
     np.testing.assert_allclose(second.prior.covariance, 200.0 * first.state.covariance)
+
+
+def test_motion_loss_prior_grows_additively_with_elapsed_time():
+    cfg = fr.NodeConfig(loss_prior="motion", loss_speed_mps=2.0)
+    node = fr.UavNode(cfg, initial=fr.Prior([1.0, 2.0, 3.0], COV))
+    node.step(fr.Prior([1.0, 2.0, 3.0], COV), [], now=10.0)
+    step = node.step(None, [], now=12.5)  # 2.5 s without a fix at 2 m/s per axis
+    np.testing.assert_allclose(step.prior.covariance, COV + 25.0 * np.eye(3))
+    step = node.step(None, [], now=13.5)  # and 1 s more, from that state
+    np.testing.assert_allclose(step.prior.covariance, COV + 29.0 * np.eye(3))
+    no_clock = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], COV)).step(None, [])
+    np.testing.assert_allclose(no_clock.prior.covariance, COV + 4.0 * np.eye(3))  # 1 s default

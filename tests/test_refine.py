@@ -242,3 +242,47 @@ def test_robust_kernels_limit_an_outlier(kernel):
     err_robust = np.linalg.norm(robust.position - truth)
     assert err_plain > 0.5
     assert err_robust < 0.25 * err_plain
+
+
+def test_inflate_adds_the_neighbours_covariance_on_the_line_of_sight():
+    prior = fr.Prior([0.0, 0.0, 0.0], 4.0 * np.eye(3))
+    cov = np.diag([1.0, 4.0, 9.0])  # along x (the line of sight): 1 m^2
+    nb = fr.Neighbour("a", [10.0, 0.0, 0.0], 8.0, 1.0, covariance=cov)
+    inflated = fr.refine_uav(prior, [nb], fr.RefineConfig(neighbour_uncertainty="inflate"))
+    same = fr.refine_uav(prior, [fr.Neighbour("a", [10.0, 0, 0], 8.0, np.sqrt(2.0))])
+    np.testing.assert_allclose(inflated.position, same.position, atol=1e-12)
+    np.testing.assert_allclose(inflated.covariance, same.covariance, atol=1e-12)
+    # by hand: minimise x^2/4 + (2 - x)^2 / 2 -> x = 4/3
+    np.testing.assert_allclose(inflated.position, [4.0 / 3.0, 0, 0], atol=1e-9)
+    exact = fr.refine_uav(prior, [nb])  # the default treats the neighbour as exact
+    np.testing.assert_allclose(exact.position, [1.6, 0, 0], atol=1e-9)
+
+
+def test_inflate_batch_matches_gtsam_path():
+    from fg_refine.batch import refine_batch
+    rng = np.random.default_rng(31)
+    config = fr.RefineConfig(neighbour_uncertainty="inflate")
+    priors, lists = [], []
+    for _ in range(200):
+        _, prior, nbs = random_problem(rng, n_nb=int(rng.integers(1, 7)))
+        a = rng.normal(size=(len(nbs), 3, 3))
+        covs = np.einsum("kij,klj->kil", a, a) + 0.1 * np.eye(3)
+        lists.append([fr.Neighbour(nb.id, nb.position, nb.range, nb.range_sigma, nb.weight,
+                                   covariance=c) for nb, c in zip(nbs, covs, strict=True)])
+        priors.append(prior)
+    for got, prior, nbs in zip(refine_batch(priors, lists, config), priors, lists, strict=True):
+        ref = fr.refine_uav(prior, nbs, config)
+        assert got.used == ref.used and got.iterations == ref.iterations
+        tol = 1e-8 if ref.converged else 1e-5
+        np.testing.assert_allclose(got.position, ref.position, atol=tol)
+
+
+def test_unreported_covariance_gets_the_configured_variance():
+    prior = fr.Prior([0.0, 0.0, 0.0], 4.0 * np.eye(3))
+    silent = fr.Neighbour("s", [10.0, 0.0, 0.0], 8.0, 1.0)  # reports no covariance
+    cfg = fr.RefineConfig(neighbour_uncertainty="inflate", unreported_variance_m2=3.0)
+    got = fr.refine_uav(prior, [silent], cfg)
+    same = fr.refine_uav(prior, [fr.Neighbour("s", [10.0, 0, 0], 8.0, 2.0)])  # 1 + 3 = 2^2
+    np.testing.assert_allclose(got.position, same.position, atol=1e-12)
+    exact = fr.refine_uav(prior, [silent], cfg.replace(unreported_variance_m2=0.0))
+    np.testing.assert_allclose(exact.position, [1.6, 0, 0], atol=1e-9)

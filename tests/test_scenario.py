@@ -70,3 +70,19 @@ def test_bad_files_name_the_key(tmp_path, text, match):
 def test_missing_file_is_a_scenario_error(tmp_path):
     with pytest.raises(sim.ScenarioError, match="cannot read scenario file"):
         sim.Scenario.load(tmp_path / "nope.toml")
+
+
+def test_refine_overrides_reach_the_node_config():
+    s = sim.Scenario.paper().with_(refine={"preset": "default", "kernel": "cauchy",
+                                           "neighbour_uncertainty": "inflate",
+                                           "unreported_variance_m2": 100.0,
+                                           "loss_prior": "motion", "residual_scale": "full"})
+    cfg = sim.node_config(s)
+    assert cfg.refine.kernel == "cauchy" and cfg.refine.neighbour_uncertainty == "inflate"
+    assert cfg.refine.unreported_variance_m2 == 100.0
+    assert cfg.loss_prior == "motion" and cfg.loss_speed_mps == 3.0
+    assert cfg.trust.residual_scale == "full"
+    plain = sim.node_config(sim.Scenario.paper())
+    assert plain == sim.node_config(sim.Scenario.paper().with_(refine={"kernel": ""}))
+    with pytest.raises(sim.ScenarioError, match=r"refine\.kernel must be one of"):
+        sim.Refine(kernel="l1")

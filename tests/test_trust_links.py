@@ -122,3 +122,15 @@ def test_selection_ignores_input_order(order):
     a = fr.select_neighbours(nbs, 4, 0.1)
     b = fr.select_neighbours([nbs[k] for k in order], 4, 0.1)
     assert [n.id for n in a] == [n.id for n in b]
+
+
+def test_full_residual_scale_counts_both_uncertainties():
+    tracker = fr.TrustTracker(fr.TrustConfig(residual_scale="full"))
+    nb_cov = np.diag([3.0, 5.0, 5.0])   # along the line of sight (x): 3 m^2
+    ref_cov = np.diag([2.0, 7.0, 7.0])  # 2 m^2 along x
+    nb = fr.Neighbour(1, [10.0, 0.0, 0.0], 13.0, 1.0, covariance=nb_cov)
+    out = tracker.update([0.0, 0.0, 0.0], [nb], reference_covariance=ref_cov)
+    # eps = |10 - 13| / sqrt(1 + 3 + 2) = 3 / sqrt(6)
+    assert out.residuals[1] == pytest.approx(3.0 / math.sqrt(6.0), rel=1e-12)
+    published = fr.TrustTracker().update([0.0, 0.0, 0.0], [nb], reference_covariance=ref_cov)
+    assert published.residuals[1] == pytest.approx(3.0)  # range scale: the covariances ignored
