@@ -123,6 +123,16 @@ def build_parser() -> argparse.ArgumentParser:
                        help="all three experiments, every figure and paper_comparison.csv")
     p.set_defaults(handler=cmd_reproduce)
 
+    p = sub.add_parser("compare", parents=[common, many],
+                       help="paired comparison of presets and scenario variants: compare.csv")
+    p.add_argument("--presets", default="paper,default",
+                   help="comma-separated presets to compare (default paper,default)")
+    p.add_argument("--variants", type=Path, nargs="*", default=[], metavar="TOML",
+                   help="scenario files to compare as well (named by their file stem)")
+    p.add_argument("--attack", choices=sim.ATTACKS, default="spoofing",
+                   help="adversary model of the sweep rows (default spoofing)")
+    p.set_defaults(handler=cmd_compare)
+
     p = sub.add_parser("spread", help="set several reproduce outputs beside the published numbers")
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR",
                    help="output directories of `fg-refine reproduce` (different --seed)")
@@ -237,6 +247,29 @@ def cmd_reproduce(args, out: Path) -> list[Path]:
     if not args.quiet:
         print(comparison.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     return written
+
+
+def cmd_compare(args, out: Path) -> list[Path]:
+    from .compare import COMPARE_METRICS, compare
+
+    base = sim.Scenario.load(args.config) if args.config else sim.Scenario.paper()
+    variants = {}
+    for preset in [p.strip() for p in args.presets.split(",") if p.strip()]:
+        if preset not in sim.PRESETS:
+            raise UsageError(f"fg-refine compare: unknown preset {preset!r}; presets are "
+                             f"{', '.join(sim.PRESETS)}")
+        variants[preset] = base.with_(refine={"preset": preset})
+    for path in args.variants:
+        variants[path.stem] = sim.Scenario.load(path)
+    if not variants:
+        raise UsageError("fg-refine compare: give at least one preset or variant")
+    with _runner(args) as runner:
+        table = compare(variants, args.runs, args.seed, args.attack, _options(args, out, runner))
+    table.insert(1, "meaning", [COMPARE_METRICS[k] for k in table["metric"]])
+    if not args.quiet:
+        print(table.drop(columns="meaning").to_string(index=False,
+                                                      float_format=lambda v: f"{v:.3f}"))
+    return [write_csv(table, out / "compare.csv")]
 
 
 def cmd_spread(args, out: Path) -> list[Path]:

@@ -142,8 +142,13 @@ class UavNode:
                 state = RefinedState(prior.position, prior.covariance)
             self._state = state
             return NodeStep(state, {}, frozenset(), prior, mode, ())
-        reference = fix.position if fix is not None else self._state.position
-        update = self.trust.update(reference, selected, prior.covariance)
+        # The reference and its uncertainty: the fix as reported (not Algorithm 2's inflation,
+        # which is a choice to distrust it in the refinement), else the prior of this epoch.
+        if fix is not None:
+            reference, reference_cov = fix.position, fix.covariance
+        else:
+            reference, reference_cov = self._state.position, prior.covariance
+        update = self.trust.update(reference, selected, reference_cov)
         weighted = [nb.with_weight(update.weights[nb.id]) for nb in selected]
         state = refine_uav(prior, weighted, cfg.refine)
         self._state = state

@@ -192,8 +192,9 @@ class SwarmNodes:
         tc = cfg.trust
         scale = np.where(sel_valid, sel_sigma, 1.0)
         if tc.residual_scale == "full":
+            ref_cov = np.where(fix_available[:, None, None], fix_covariance, prior_cov)
             var = scale**2 + _los_variance(ref, sel_pos, np.broadcast_to(
-                prior_cov[:, None], sel_pos.shape + (3,)))
+                ref_cov[:, None], sel_pos.shape + (3,)))
             if sel_cov is not None:
                 var += _los_variance(ref, sel_pos, sel_cov)
             scale = np.sqrt(np.maximum(var, 0.0))

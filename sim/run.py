@@ -75,6 +75,10 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
     trust = base.trust if rf.trust else base.trust.replace(enabled=False)
     if rf.residual_scale:
         trust = trust.replace(residual_scale=rf.residual_scale)
+    for key, field_name in (("trust_lambda", "lam"), ("trust_eta", "eta"),
+                            ("trust_initial", "initial")):
+        if getattr(rf, key) != -1.0:
+            trust = trust.replace(**{field_name: float(getattr(rf, key))})
     refine = base.refine
     if rf.kernel:
         refine = refine.replace(kernel=rf.kernel)

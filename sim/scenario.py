@@ -225,7 +225,9 @@ class Refine:
     (RefineConfig.kernel), ``neighbour_uncertainty`` (RefineConfig), ``residual_scale``
     (TrustConfig), ``loss_prior`` (NodeConfig; the motion model uses the scenario's
     ``motion.speed_clip_mps`` as the speed), ``unreported_variance_m2`` (RefineConfig; -1 leaves
-    the preset's)."""
+    the preset's), ``trust_lambda``, ``trust_eta``, ``trust_initial`` (TrustConfig.lam, eta,
+    initial; -1 leaves the preset's). Values out of an option's own range are refused by
+    fg_refine when the node is made."""
 
     preset: str = "paper"
     trust: bool = True
@@ -234,6 +236,9 @@ class Refine:
     residual_scale: str = ""
     loss_prior: str = ""
     unreported_variance_m2: float = -1.0
+    trust_lambda: float = -1.0
+    trust_eta: float = -1.0
+    trust_initial: float = -1.0
 
     def __post_init__(self) -> None:
         from fg_refine.config import KERNELS, NEIGHBOUR_UNCERTAINTY, RESIDUAL_SCALES
@@ -243,6 +248,12 @@ class Refine:
                and (self.unreported_variance_m2 >= 0 or self.unreported_variance_m2 == -1.0),
                "refine.unreported_variance_m2", self.unreported_variance_m2,
                ">= 0 (or left out for the preset's)")
+        for key, high in (("trust_lambda", math.inf), ("trust_eta", 1.0),
+                          ("trust_initial", 1.0)):
+            value = getattr(self, key)
+            ok = isinstance(value, float | int) and not isinstance(value, bool) and (
+                value == -1.0 or 0.0 <= value <= high)
+            _check(ok, f"refine.{key}", value, f"in [0, {high}] (or left out for the preset's)")
         _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
         _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
         for key, options in (("kernel", KERNELS), ("neighbour_uncertainty", NEIGHBOUR_UNCERTAINTY),

@@ -149,3 +149,21 @@ def test_spread_of_reproductions(tmp_path):
     res = fg("spread", str(tmp_path / "r0"), str(tmp_path / "missing"), "--out", str(tmp_path))
     assert res.returncode == 2 and "cannot read" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_compare_writes_one_column_per_variant(tmp_path):
+    variant = tmp_path / "motion.toml"
+    variant.write_text('[refine]\npreset = "default"\nloss_prior = "motion"\n')
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[world]\nepochs = 12\n")
+    res = fg("compare", "--presets", "paper", "--variants", str(variant), "--config", str(cfg),
+             "--runs", "3", "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    t = pd.read_csv(tmp_path / "compare.csv")
+    assert list(t.columns) == ["metric", "meaning", "paper", "motion"]
+    values = t.set_index("metric")
+    assert values.loc["ensemble_cold_local_m", "paper"] == values.loc["ensemble_cold_local_m",
+                                                                       "motion"]  # paired
+    assert 0 <= values.loc["cohort_cold_better_pct", "motion"] <= 100
+    res = fg("compare", "--presets", "best", "--out", str(tmp_path))
+    assert res.returncode == 2 and "unknown preset 'best'" in res.stderr

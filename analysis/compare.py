@@ -1,0 +1,94 @@
+"""Paired comparison of estimator variants on the same seeds: every measure of the published
+experiments plus consistency (ANEES), detection and efficiency (RMSE / CRLB)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import pandas as pd
+
+import sim
+
+from . import metrics as m
+from .experiments import RunOptions, cold_start, malicious_sweep, run_many, run_seeds
+
+__all__ = ["compare", "COMPARE_METRICS"]
+
+#: The rows of the comparison table, in order, with what each is.
+COMPARE_METRICS = {
+    "ensemble_cold_local_m": "ensemble, epochs 0-9: mean honest local error",
+    "ensemble_cold_refined_m": "ensemble, epochs 0-9: mean honest refined error",
+    "ensemble_post_local_m": "ensemble, epochs 10-last: mean honest local error",
+    "ensemble_post_refined_m": "ensemble, epochs 10-last: mean honest refined error",
+    "ensemble_post_epochs_better": "ensemble: epochs from 10 whose mean refined < mean local",
+    "anees_post": "ANEES of honest refined estimates, mean over epochs from 10",
+    "anees_post_in_band": "epochs from 10 whose ANEES lies in its 95 % chi-square band",
+    "rmse_over_crlb_post": "refined RMSE / sqrt(mean CRLB trace), mean over epochs from 10",
+    "rmse_over_crlb_nbunc_post": "the same against the bound with neighbour uncertainty",
+    "f1_final": "ensemble (20 % attackers): F1 of flags against the truly malicious, last epoch",
+    "false_flag_rate_final": "ensemble: flagged honest / honest selected, last epoch",
+    "cohort_cold_refined_m": "cold-start cohort: cold-window mean refined error",
+    "cohort_cold_better_pct": "cold-start cohort: runs whose refined beats the baseline, cold",
+    "cohort_post_refined_m": "cold-start cohort: post-window mean refined error",
+    "cohort_post_better_pct": "cold-start cohort: runs whose refined beats the baseline, post",
+    "attack_0pct_m": "sweep (the attack given): final honest error, no attackers",
+    "attack_40pct_m": "the same with 40 % attackers",
+    "attack_50pct_m": "the same with 50 % attackers",
+    "attack_40pct_ratio": "40 % over 0 %",
+    "attack_50pct_ratio": "50 % over 0 %",
+}
+
+
+def _variant_measures(scenario: sim.Scenario, runs: int, seed: int, attack: str,
+                      options: RunOptions | None) -> dict[str, float]:
+    rows = run_many(scenario, run_seeds(seed, runs), options=options)
+    per = m.honest_epoch_means(rows).groupby("epoch")[["local_err", "refined_err"]].mean()
+    cold, post = per.loc[:9], per.loc[10:]
+    anees = m.anees_by_epoch(rows)
+    anees_post = anees[anees["epoch"] >= 10]
+    eff = m.efficiency_by_epoch(rows)
+    eff_post = eff[eff["epoch"] >= 10]
+    det = m.detection_by_epoch(rows)
+    coh = cold_start(scenario, runs, seed, options=options).summary.set_index("metric")
+    attacked = scenario.with_(adversary={"attack": attack})
+    sweep = malicious_sweep(attacked, runs, seed, [0.0, 0.4, 0.5], options=options).table
+    trust = sweep[sweep["arm"] == "trust"].set_index("fraction")["mean"]
+    return {
+        "ensemble_cold_local_m": cold["local_err"].mean(),
+        "ensemble_cold_refined_m": cold["refined_err"].mean(),
+        "ensemble_post_local_m": post["local_err"].mean(),
+        "ensemble_post_refined_m": post["refined_err"].mean(),
+        "ensemble_post_epochs_better": float((post["refined_err"] < post["local_err"]).sum()),
+        "anees_post": anees_post["anees"].mean(),
+        "anees_post_in_band": float(((anees_post["anees"] >= anees_post["low"])
+                                     & (anees_post["anees"] <= anees_post["high"])).sum()),
+        "rmse_over_crlb_post": eff_post["ratio"].mean(),
+        "rmse_over_crlb_nbunc_post": eff_post["ratio_nbunc"].mean(),
+        "f1_final": float(det["f1"].iloc[-1]),
+        "false_flag_rate_final": float(det["false_flag_rate"].iloc[-1]),
+        "cohort_cold_refined_m": coh.loc["cold_mean", "refined"],
+        "cohort_cold_better_pct": coh.loc["better_pct_cold", "refined"],
+        "cohort_post_refined_m": coh.loc["post_mean", "refined"],
+        "cohort_post_better_pct": coh.loc["better_pct_post", "refined"],
+        "attack_0pct_m": trust.loc[0.0],
+        "attack_40pct_m": trust.loc[0.4],
+        "attack_50pct_m": trust.loc[0.5],
+        "attack_40pct_ratio": trust.loc[0.4] / trust.loc[0.0],
+        "attack_50pct_ratio": trust.loc[0.5] / trust.loc[0.0],
+    }
+
+
+def compare(variants: Mapping[str, sim.Scenario], runs: int = 100, seed: int = 0,
+            attack: str = "spoofing", options: RunOptions | None = None) -> pd.DataFrame:
+    """One column per variant (same seeds for all), one row per measure of COMPARE_METRICS."""
+    if not variants:
+        raise sim.ScenarioError("compare needs at least one variant")
+    if attack not in sim.ATTACKS:
+        raise sim.ScenarioError(f"attack must be one of {', '.join(sim.ATTACKS)}, got {attack!r}")
+    table = pd.DataFrame({"metric": list(COMPARE_METRICS)})
+    for name, scenario in variants.items():
+        values = _variant_measures(scenario, runs, seed, attack, options)
+        table[name] = [float(values[k]) if np.isfinite(values[k]) else np.nan
+                       for k in COMPARE_METRICS]
+    return table
