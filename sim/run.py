@@ -105,10 +105,15 @@ def _cov_diag(scale: np.ndarray, vertical: float) -> np.ndarray:
 
 
 def _trace_inverse(info: np.ndarray) -> np.ndarray:
-    """trace(J^-1) per row; inf where J is singular (an unobservable direction)."""
-    eig = np.linalg.eigvalsh(info)
-    singular = eig[:, 0] <= 1e-12 * np.maximum(eig[:, -1], 1e-300)
-    return np.where(singular, np.inf, (1.0 / np.where(singular[:, None], 1.0, eig)).sum(axis=1))
+    """trace(J^-1) per row, in closed form: the sum of J's principal 2x2 minors over det(J); inf
+    where J is singular (an unobservable direction: det <= 1e-12 of trace(J)^3)."""
+    a, b, c = info[:, 0, 0], info[:, 1, 1], info[:, 2, 2]
+    d, e, f = info[:, 0, 1], info[:, 0, 2], info[:, 1, 2]
+    minors = (b * c - f * f) + (a * c - e * e) + (a * b - d * d)
+    det = a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e)
+    scale = (a + b + c) ** 3
+    singular = det <= 1e-12 * np.maximum(scale, 1e-300)
+    return np.where(singular, np.inf, minors / np.where(singular, 1.0, det))
 
 
 def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario):
@@ -128,10 +133,17 @@ def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario)
     u = diff / np.where(use, dist, 1.0)[..., None]
     var = range_sigma(dist, scenario) ** 2
     proj = np.einsum("bki,bkij,bkj->bk", u, nb_cov, u)
-    outer = np.einsum("bki,bkj->bkij", u, u)
-    exact = info + np.einsum("bk,bkij->bij", np.where(use, 1.0 / var, 0.0), outer)
-    uncertain = info + np.einsum("bk,bkij->bij", np.where(use, 1.0 / (var + proj), 0.0), outer)
-    return _trace_inverse(exact), _trace_inverse(uncertain)
+    pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+    out = []
+    for w in (np.where(use, 1.0 / var, 0.0), np.where(use, 1.0 / (var + proj), 0.0)):
+        j = info.copy()
+        for r, c in pairs:  # J += sum_k w_k u_k u_k^T, one component at a time
+            term = (w * u[..., r] * u[..., c]).sum(axis=1)
+            j[:, r, c] += term
+            if r != c:
+                j[:, c, r] += term
+        out.append(_trace_inverse(j))
+    return out[0], out[1]
 
 
 def _check_seed(seed) -> int:
