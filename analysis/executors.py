@@ -90,10 +90,13 @@ class Task:
 def compute(task: Task) -> pd.DataFrame:
     """Run one chunk (the function every executor calls)."""
     scenario = sim.Scenario.from_dict(task.scenario)
+    cramer_rao = task.reducer == "rows"  # the reduced tables never read the bound columns
     if task.backend == "batch":
-        rows = sim.run_many_lockstep(scenario, list(task.seeds), run_offset=task.offset)
+        rows = sim.run_many_lockstep(scenario, list(task.seeds), run_offset=task.offset,
+                                     cramer_rao=cramer_rao)
     else:
-        rows = pd.concat([sim.run(scenario, s, run_index=task.offset + k, backend="gtsam")
+        rows = pd.concat([sim.run(scenario, s, run_index=task.offset + k, backend="gtsam",
+                                  cramer_rao=cramer_rao)
                           for k, s in enumerate(task.seeds)], ignore_index=True)
     return REDUCERS[task.reducer](rows)
 

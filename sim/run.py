@@ -153,15 +153,16 @@ def _check_seed(seed) -> int:
 
 
 def run(scenario: Scenario, seed: int, run_index: int = 0, messages: list | None = None,
-        backend: str = "gtsam") -> pd.DataFrame:
+        backend: str = "gtsam", cramer_rao: bool = True) -> pd.DataFrame:
     """Simulate one run and return its tidy rows (``COLUMNS``), epoch-major, UAV-minor.
 
     ``messages``: if a list is given, one dict per message an honest UAV received is appended to
     it (run, epoch, uav, neighbour, malicious, true_range_m, range_m, range_sigma_m, quality, the
     reported position ``reported_x/y/z`` and the sender's ``truth_x/y/z``), for inspection.
+    ``cramer_rao=False`` skips the Cramer-Rao bounds (their columns stay NaN; about 15 % faster).
     """
     return run_many_lockstep(scenario, [seed], run_offset=run_index, messages=messages,
-                             backend=backend)
+                             backend=backend, cramer_rao=cramer_rao)
 
 
 class _Links:
@@ -205,7 +206,8 @@ def _pairs(pos: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray, np
 
 
 def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int = 0,
-                      messages: list | None = None, backend: str = "batch") -> pd.DataFrame:
+                      messages: list | None = None, backend: str = "batch",
+                      cramer_rao: bool = True) -> pd.DataFrame:
     """Simulate ``len(seeds)`` runs of one scenario stepped together; run r uses ``seeds[r]``
     and gets run index ``run_offset + r``. The rows equal those of ``run`` for each seed."""
     if not isinstance(scenario, Scenario):
@@ -424,11 +426,12 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
             whitened = np.einsum("bij,bj->bi", np.linalg.pinv(safe_cov), err)
         nees = np.einsum("bi,bi->b", err, whitened)
         o["refined_nees"][:] = np.where(h, nees.reshape(r_count, n), np.nan)
-        crlb, crlb_unc = _crlb(pos.reshape(b, 3), flat_avail, flat_fix_cov,
-                               sel_valid & ~sel_bad, pos[run_idx[:, None], sel],
-                               broadcast_cov[run_idx[:, None], sel], scenario)
-        o["crlb_trace_m2"][:] = np.where(h, crlb.reshape(r_count, n), np.nan)
-        o["crlb_nbunc_trace_m2"][:] = np.where(h, crlb_unc.reshape(r_count, n), np.nan)
+        if cramer_rao:
+            crlb, crlb_unc = _crlb(pos.reshape(b, 3), flat_avail, flat_fix_cov,
+                                   sel_valid & ~sel_bad, pos[run_idx[:, None], sel],
+                                   broadcast_cov[run_idx[:, None], sel], scenario)
+            o["crlb_trace_m2"][:] = np.where(h, crlb.reshape(r_count, n), np.nan)
+            o["crlb_nbunc_trace_m2"][:] = np.where(h, crlb_unc.reshape(r_count, n), np.nan)
         broadcast_pos, broadcast_cov = new_pos, new_cov
 
     frame = pd.DataFrame({name: out[name].reshape(-1) for name in COLUMNS})

@@ -170,3 +170,11 @@ def test_crlb_of_a_single_uav_by_hand():
     assert exact[0] == pytest.approx(expected)
     expected_unc = 1 / (1 / 4 + 1 / (var + 1.0)) * 2 + 9.0
     assert unc[0] == pytest.approx(expected_unc)
+
+
+def test_skipping_the_bounds_changes_nothing_else(paper_run):
+    rows, _ = paper_run
+    quick = sim.run(sim.Scenario.paper(), SEED, cramer_rao=False)
+    bound_cols = ["crlb_trace_m2", "crlb_nbunc_trace_m2"]
+    assert quick[bound_cols].isna().all().all()
+    pd.testing.assert_frame_equal(quick.drop(columns=bound_cols), rows.drop(columns=bound_cols))
