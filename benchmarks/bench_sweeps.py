@@ -80,6 +80,7 @@ def bench_parallel(runs: int, repeats: int, backend: str) -> None:
 
 _CHILD = """
 import json, resource, sys, time
+import scipy.spatial  # imported lazily by large swarms: a one-time cost, kept out of the timing
 import sim
 n = int(sys.argv[1])
 s = sim.Scenario.paper().with_(world={"n_uavs": n, "box_m": 50.0 * (n / 10) ** (1 / 3)})
