@@ -13,6 +13,7 @@ times seconds.
     True
 """
 
+from .batch import refine_batch
 from .config import COVARIANCE_RULES, KERNELS, NodeConfig, RefineConfig, TrustConfig
 from .errors import FgRefineError
 from .links import (
@@ -48,6 +49,7 @@ __all__ = [
     "UavNode",
     "distance_quality",
     "link_quality",
+    "refine_batch",
     "refine_uav",
     "rssi_quality",
     "select_neighbours",
