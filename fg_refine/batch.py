@@ -25,9 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import RefineConfig
+from .config import COST_RTOL, MAX_HALVINGS, RefineConfig
 from .errors import FgRefineError
-from .graph import COST_RTOL, MAX_HALVINGS
 from .refine import check_neighbours, inflate_neighbours
 from .types import Neighbour, Prior, RefinedState
 

@@ -25,6 +25,12 @@ KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.38
 #: covariance of x at the returned estimate (neighbour positions held fixed), no damping.
 COVARIANCE_RULES = ("damped", "marginal")
 
+#: Line search: at most this many halvings of a Gauss-Newton step (down to 2^-10 of it).
+MAX_HALVINGS = 10
+#: Line search: a step is accepted when cost <= (1 + COST_RTOL) * current cost, so that rounding
+#: near the optimum (cost differences of a few ulps) never rejects a step.
+COST_RTOL = 1e-12
+
 #: How a neighbour's own uncertainty enters its range factor (RefineConfig.neighbour_uncertainty).
 NEIGHBOUR_UNCERTAINTY = ("exact", "inflate")
 

@@ -31,7 +31,7 @@ from collections.abc import Sequence
 import gtsam
 import numpy as np
 
-from .config import RefineConfig
+from .config import COST_RTOL, MAX_HALVINGS, RefineConfig
 from .types import Neighbour, Prior, RefinedState
 
 __all__ = ["X", "build_graph", "solve"]
@@ -39,11 +39,6 @@ __all__ = ["X", "build_graph", "solve"]
 #: Key of the UAV's own position; neighbour k (0-based) is key k + 1.
 X = 0
 
-#: Line search: at most this many halvings of a Gauss-Newton step (down to 2^-10 of it).
-MAX_HALVINGS = 10
-#: Line search: a step is accepted when cost <= (1 + COST_RTOL) * current cost, so that rounding
-#: near the optimum (cost differences of a few ulps) never rejects a step.
-COST_RTOL = 1e-12
 
 _MESTIMATORS = {
     "huber": gtsam.noiseModel.mEstimator.Huber,

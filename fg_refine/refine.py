@@ -9,7 +9,6 @@ import numpy as np
 
 from .config import RefineConfig
 from .errors import FgRefineError
-from .graph import solve
 from .types import Neighbour, Prior, RefinedState
 
 __all__ = ["refine_uav", "check_neighbours", "line_of_sight_variance", "inflate_neighbours"]
@@ -101,4 +100,6 @@ def refine_uav(
         return RefinedState(prior.position, prior.covariance, 0, True, (), 0.0)
     if config.neighbour_uncertainty == "inflate":
         active = inflate_neighbours(prior.position, active, config.unreported_variance_m2)
+    from .graph import solve  # GTSAM is loaded on first use: batch-only workers start faster
+
     return solve(prior, active, config)
