@@ -281,7 +281,8 @@ class Runner:
 
 
 def run_tasks(tasks: Sequence[Task], executor: str = "serial", jobs: int = 1,
-              scheduler: str | None = None, store: ChunkStore | None = None,
+              scheduler: str | None = None,
+              store: ChunkStore | Sequence[ChunkStore | None] | None = None,
               progress: Callable[[int, int], None] | None = None) -> list[pd.DataFrame]:
     """Compute ``tasks`` with a Runner opened for just this call."""
     with Runner(executor, jobs, scheduler) as runner:

@@ -17,7 +17,7 @@ import pandas as pd
 import sim
 
 from . import metrics as m
-from .executors import DEFAULT_CHUNK_RUNS, ChunkStore, Runner, make_tasks
+from .executors import DEFAULT_CHUNK_RUNS, ChunkStore, Runner, make_tasks, run_tasks
 
 __all__ = [
     "RunOptions",
@@ -94,12 +94,11 @@ def _execute(plans: Sequence[_Plan], options: RunOptions | None, progress: Progr
             tasks += made
             owner += [k] * len(made)
             stores += [store] * len(made)
-    runner = options.runner
-    if runner is None:
-        with Runner(options.executor, options.jobs, options.scheduler) as runner:
-            results = runner.run(tasks, stores, progress)
+    if options.runner is None:
+        results = run_tasks(tasks, options.executor, options.jobs, options.scheduler, stores,
+                            progress)
     else:
-        results = runner.run(tasks, stores, progress)
+        results = options.runner.run(tasks, stores, progress)
     out = []
     for k, plan in enumerate(plans):
         parts: dict[str, list[pd.DataFrame]] = {}
@@ -109,12 +108,6 @@ def _execute(plans: Sequence[_Plan], options: RunOptions | None, progress: Progr
         out.append(plan.assemble({tag: pd.concat(frames, ignore_index=True)
                                   for tag, frames in parts.items()}))
     return out
-
-
-def _compute(name: str, parts: list[tuple[str, sim.Scenario]], seeds: list[int], reducer: str,
-             options: RunOptions | None, progress: Progress) -> dict[str, pd.DataFrame]:
-    """Run every (tag, scenario) part over ``seeds``; return the reduced table of each part."""
-    return _execute([_Plan(name, parts, seeds, reducer, lambda d: d)], options, progress)[0]
 
 
 def run_seeds(master_seed: int, runs: int) -> list[int]:
@@ -131,8 +124,8 @@ def run_seeds(master_seed: int, runs: int) -> list[int]:
 def run_many(scenario: sim.Scenario, seeds: Sequence[int], progress: Progress = None,
              options: RunOptions | None = None) -> pd.DataFrame:
     """The tidy rows of runs 0, 1, ... with ``seeds`` (all of them, concatenated)."""
-    return _compute("rows", [("rows", scenario)], list(seeds), "rows", options,
-                    progress)["rows"]
+    plan = _Plan("rows", [("rows", scenario)], list(seeds), "rows", lambda parts: parts["rows"])
+    return _execute([plan], options, progress)[0]
 
 
 def _base(scenario: sim.Scenario | None) -> sim.Scenario:

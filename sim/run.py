@@ -223,6 +223,9 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
     attacks = [make_attack(scenario.adversary) for _ in seeds]
     links = [_Links(scenario) for _ in seeds]
     config = node_config(scenario)
+    # only these options read the covariances that neighbours broadcast
+    uses_nb_cov = (config.refine.neighbour_uncertainty == "inflate"
+                   or config.trust.residual_scale == "full")
 
     pos = np.stack([d.truth0 for d in draws])            # (R, N, 3)
     vel = np.stack([d.velocity0 for d in draws])
@@ -354,8 +357,10 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
             c_q = np.zeros((b, width))
             c_q[recv, slot] = q_m
             c_stamp = np.full((b, width), stamp)
-            c_cov = np.full((b, width, 3, 3), np.nan)
-            c_cov[recv, slot] = np.where(no_cov[:, None, None], np.nan, rep_cov)
+            c_cov = None
+            if uses_nb_cov:
+                c_cov = np.full((b, width, 3, 3), np.nan)
+                c_cov[recv, slot] = np.where(no_cov[:, None, None], np.nan, rep_cov)
             # malicious rows have no candidates: they are "lonely" and cost nothing
             step = swarm.step(flat_avail, flat_fix_pos, flat_fix_cov, low,
                               Candidates(ids, c_pos, c_rng, c_sig, c_q, c_stamp, c_cov), now=now)
