@@ -15,7 +15,7 @@ from . import _validation as v
 from .errors import FgRefineError
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
-           "RefineConfig", "TrustConfig", "NodeConfig"]
+           "FLAG_RULES", "RefineConfig", "TrustConfig", "NodeConfig"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851}
@@ -40,6 +40,15 @@ NEIGHBOUR_UNCERTAINTY = ("exact", "inflate")
 #: reference position itself (the prior of Algorithm 2), so that a weak own fix does not make
 #: honest neighbours look inconsistent.
 RESIDUAL_SCALES = ("range", "full")
+
+#: When Algorithm 3 flags a neighbour (TrustConfig.flag_rule). ``score`` (published): while the
+#: smoothed score sbar < s_min. ``nis``: while the smoothed normalised residual squared
+#: nbar(t) = nis_eta nbar(t-1) + (1 - nis_eta) eps(t)^2 (nbar(-1) = 1, its expectation for a
+#: consistent neighbour) exceeds nis_limit. The bounded score saturates at 0 for any large
+#: residual, so a neighbour whose lie is large in some epochs and small in others averages to a
+#: middling sbar; eps^2 keeps the size of each lie, and for an honest neighbour it is chi-square
+#: with 1 dof when the scale is right (residual_scale = "full"), which sets the false-flag rate.
+FLAG_RULES = ("score", "nis")
 
 
 class _Validated:
@@ -93,7 +102,7 @@ class RefineConfig(_Validated):
     coincident_tol_m: float = 1e-8
     keep_best: bool = True
     line_search: bool = True
-    neighbour_uncertainty: str = "exact"
+    neighbour_uncertainty: str = "inflate"
     unreported_variance_m2: float = 0.0
 
     def __post_init__(self) -> None:
@@ -126,7 +135,8 @@ class RefineConfig(_Validated):
         """The published step: I = 6, ||Delta|| < 1e-4 m, eps = 1e-3 in every step and in the
         covariance (H + 1e-3 I)^-1, prior (Sigma~ + 1e-6 I)^-1, plain least squares."""
         return cls(max_iterations=6, step_tolerance_m=1e-4, damping=1e-3, prior_jitter_m2=1e-6,
-                   kernel="none", covariance_rule="damped", keep_best=False, line_search=False)
+                   kernel="none", covariance_rule="damped", keep_best=False, line_search=False,
+                   neighbour_uncertainty="exact", unreported_variance_m2=0.0)
 
 
 @dataclass(frozen=True)
@@ -142,17 +152,27 @@ class TrustConfig(_Validated):
     s_min : flag a neighbour while sbar < s_min, in [0, 1].
     initial : sbar before a neighbour's first check, in [0, 1].
     residual_scale : ``range`` (published) or ``full`` (see RESIDUAL_SCALES).
+    flag_rule : ``score`` (published) or ``nis`` (see FLAG_RULES); omega = q sbar either way.
+    nis_eta : the memory of nbar in [0, 1) (``nis`` rule).
+    nis_limit : flag while nbar > nis_limit (``nis`` rule, > 0; nbar is 1 on average for an
+        honest neighbour).
     """
 
     enabled: bool = True
-    lam: float = 2.0
-    eta: float = 0.8
+    lam: float = 1.0
+    eta: float = 0.6
     s_min: float = 0.2
-    initial: float = 0.8
-    residual_scale: str = "range"
+    initial: float = 0.5
+    residual_scale: str = "full"
+    flag_rule: str = "nis"
+    nis_eta: float = 0.9
+    nis_limit: float = 2.5
 
     def __post_init__(self) -> None:
         v.choice("TrustConfig.residual_scale", self.residual_scale, RESIDUAL_SCALES)
+        v.choice("TrustConfig.flag_rule", self.flag_rule, FLAG_RULES)
+        v.real("TrustConfig.nis_eta", self.nis_eta, low=0.0, high=1.0, high_open=True)
+        v.real("TrustConfig.nis_limit", self.nis_limit, low=0.0, low_open=True)
         if not isinstance(self.enabled, bool):
             raise FgRefineError(f"TrustConfig.enabled must be a bool, got {self.enabled!r}")
         v.real("TrustConfig.lam", self.lam, low=0.0, low_open=True)
@@ -162,8 +182,10 @@ class TrustConfig(_Validated):
 
     @classmethod
     def paper(cls) -> TrustConfig:
-        """lambda = 2, eta = 0.8, s_min = 0.2, sbar starting at 0.8."""
-        return cls(enabled=True, lam=2.0, eta=0.8, s_min=0.2, initial=0.8)
+        """lambda = 2, eta = 0.8, s_min = 0.2, sbar starting at 0.8, residuals in sigma_d, flag
+        while sbar < s_min."""
+        return cls(enabled=True, lam=2.0, eta=0.8, s_min=0.2, initial=0.8, residual_scale="range",
+                   flag_rule="score")
 
 
 @dataclass(frozen=True)
@@ -189,9 +211,13 @@ class NodeConfig(_Validated):
         may have moved since, Sigma + (loss_speed_mps * dt)^2 I, with dt the time since the last
         step (``now`` differences; ``default_dt_s`` when unknown).
     loss_speed_mps, default_dt_s : for ``motion`` (m/s, s; > 0).
+    select_unflagged : False (published): selection keeps the best n links and trust checks
+        those n. True: trust checks every fresh message of good enough quality, and the budget n
+        goes to the best links among the neighbours not flagged (flagged ones fill any slots
+        left, at weight 0), so a flagged attacker no longer takes an honest neighbour's slot.
     """
 
-    refine: RefineConfig = field(default_factory=RefineConfig)
+    refine: RefineConfig = field(default_factory=lambda: RefineConfig(unreported_variance_m2=100.0))
     trust: TrustConfig = field(default_factory=TrustConfig)
     gamma_boot: float = 50.0
     gamma_loss: float = 200.0
@@ -200,9 +226,10 @@ class NodeConfig(_Validated):
     max_neighbours: int = 6
     min_quality: float = 0.0
     no_neighbour_rule: str = "prior"
-    loss_prior: str = "scale"
-    loss_speed_mps: float = 3.0
+    loss_prior: str = "motion"
+    loss_speed_mps: float = 6.0
     default_dt_s: float = 1.0
+    select_unflagged: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.refine, RefineConfig):
@@ -221,6 +248,9 @@ class NodeConfig(_Validated):
         v.choice("NodeConfig.loss_prior", self.loss_prior, ("scale", "motion"))
         v.real("NodeConfig.loss_speed_mps", self.loss_speed_mps, low=0.0, low_open=True)
         v.real("NodeConfig.default_dt_s", self.default_dt_s, low=0.0, low_open=True)
+        if not isinstance(self.select_unflagged, bool):
+            raise FgRefineError(
+                f"NodeConfig.select_unflagged must be a bool, got {self.select_unflagged!r}")
 
     @classmethod
     def paper(cls) -> NodeConfig:
@@ -229,4 +259,5 @@ class NodeConfig(_Validated):
         trust. ``max_age_s = 1.5`` keeps every previous-epoch message (dt = 1 s), as published."""
         return cls(refine=RefineConfig.paper(), trust=TrustConfig.paper(), gamma_boot=50.0,
                    gamma_loss=200.0, sigma_max_m2=math.inf, max_age_s=1.5, max_neighbours=6,
-                   min_quality=0.0, no_neighbour_rule="fix_or_previous")
+                   min_quality=0.0, no_neighbour_rule="fix_or_previous", loss_prior="scale",
+                   select_unflagged=False)

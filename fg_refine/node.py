@@ -10,6 +10,8 @@ One epoch, ``UavNode.step(fix, neighbours, now)``:
 2. Selection: drop messages older than Delta_max, links below the minimum quality, keep the top n
    by quality (each neighbour's ``weight`` is its link quality q_ij here).
 3. Trust (Algorithm 3) against p_ref = the fix if there is one, else p^(t-1): omega_ij, F_i(t).
+   With ``select_unflagged``, steps 2 and 3 swap: trust checks every fresh message, then the top
+   n go to unflagged neighbours first.
 4. Refinement (Algorithm 1) with the prior of step 1 and the weights of step 3.
 """
 
@@ -45,6 +47,8 @@ class NodeStep:
     prior : the prior that entered Algorithm 1 (after Algorithm 2's inflation).
     mode : one of MODES.
     selected : ids of the neighbours kept by selection, best link first.
+    checked : ids of the neighbours trust checked this epoch (``selected``, or with
+        ``select_unflagged`` every fresh message); ``flagged`` is a subset of these.
     """
 
     state: RefinedState
@@ -53,6 +57,7 @@ class NodeStep:
     prior: Prior
     mode: str
     selected: tuple[NeighbourId, ...]
+    checked: tuple[NeighbourId, ...] = ()
 
 
 def _as_state(name: str, value: Prior | RefinedState | None) -> RefinedState | None:
@@ -131,8 +136,9 @@ class UavNode:
         if now is not None:
             self._last_now = now
         prior, mode = self.bootstrap_prior(fix, dt)
+        budget = max(len(items), 1) if cfg.select_unflagged else cfg.max_neighbours
         selected = select_neighbours(
-            items, cfg.max_neighbours, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
+            items, budget, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
         )
         if not selected:
             if cfg.no_neighbour_rule == "fix_or_previous":
@@ -141,7 +147,7 @@ class UavNode:
             else:
                 state = RefinedState(prior.position, prior.covariance)
             self._state = state
-            return NodeStep(state, {}, frozenset(), prior, mode, ())
+            return NodeStep(state, {}, frozenset(), prior, mode, (), ())
         # The reference and its uncertainty: the fix as reported (not Algorithm 2's inflation,
         # which is a choice to distrust it in the refinement), else the prior of this epoch.
         if fix is not None:
@@ -149,9 +155,14 @@ class UavNode:
         else:
             reference, reference_cov = self._state.position, prior.covariance
         update = self.trust.update(reference, selected, reference_cov)
-        weighted = [nb.with_weight(update.weights[nb.id]) for nb in selected]
+        checked = tuple(nb.id for nb in selected)
+        if cfg.select_unflagged:
+            # stable sort: unflagged first, each group still best link first
+            selected = sorted(selected, key=lambda nb: nb.id in update.flagged)
+            selected = selected[:cfg.max_neighbours]
+        weights = {nb.id: update.weights[nb.id] for nb in selected}
+        weighted = [nb.with_weight(weights[nb.id]) for nb in selected]
         state = refine_uav(prior, weighted, cfg.refine)
         self._state = state
-        return NodeStep(
-            state, update.weights, update.flagged, prior, mode, tuple(nb.id for nb in selected)
-        )
+        return NodeStep(state, weights, update.flagged, prior, mode,
+                        tuple(nb.id for nb in selected), checked)

@@ -45,7 +45,9 @@ class Candidates:
 class SwarmStep:
     """One epoch of B nodes. position (B, 3), covariance (B, 3, 3), mode (B,) codes of
     MODE_CODES; selected (B, n) ids best link first (-1 pads), weight (B, n) omega, flagged
-    (B, n); n_used (B,) neighbours in the graph; iterations (B,), converged (B,)."""
+    (B, n); n_used (B,) neighbours in the graph; iterations (B,), converged (B,); checked (B, K)
+    the ids trust checked (``selected``, or every fresh candidate with ``select_unflagged``) and
+    checked_flagged (B, K) which of them are flagged."""
 
     position: np.ndarray
     covariance: np.ndarray
@@ -56,6 +58,8 @@ class SwarmStep:
     n_used: np.ndarray
     iterations: np.ndarray
     converged: np.ndarray
+    checked: np.ndarray
+    checked_flagged: np.ndarray
 
 
 class _PairStore:
@@ -123,6 +127,7 @@ class SwarmNodes:
                                 f"{self.covariance.shape}")
         self.id_space = int(id_space)
         self.trust = _PairStore(config.trust.initial)
+        self.nis = _PairStore(1.0)
         self._last_now: float | None = None
 
     def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
@@ -169,7 +174,8 @@ class SwarmNodes:
         neg_q = np.where(valid, -cand.quality, np.inf)
         order = np.lexsort((np.where(valid, cand.ids, np.iinfo(np.int64).max), neg_q), axis=-1)
         n = min(cfg.max_neighbours, cand.ids.shape[1])
-        take = order[:, :n]
+        # with select_unflagged trust checks every column, then the top n are taken below
+        take = order if cfg.select_unflagged else order[:, :n]
         rows = np.arange(b)[:, None]
         sel_valid = valid[rows, take]
         sel_ids = np.where(sel_valid, cand.ids[rows, take], -1)
@@ -205,12 +211,33 @@ class SwarmNodes:
             sbar = np.ones(sel_ids.shape)
             sbar[sel_valid] = tc.eta * self.trust.get(keys) + (1.0 - tc.eta) * score[sel_valid]
             self.trust.set(keys, sbar[sel_valid])
-            flagged = sel_valid & (sbar < tc.s_min)
+            if tc.flag_rule == "nis":
+                nbar = np.zeros(sel_ids.shape)
+                nbar[sel_valid] = (tc.nis_eta * self.nis.get(keys)
+                                   + (1.0 - tc.nis_eta) * (eps * eps)[sel_valid])
+                self.nis.set(keys, nbar[sel_valid])
+                flagged = sel_valid & (nbar > tc.nis_limit)
+            else:
+                flagged = sel_valid & (sbar < tc.s_min)
             weight = np.where(flagged, 0.0, sel_q * sbar)
         else:
             flagged = np.zeros(sel_ids.shape, dtype=bool)
             weight = sel_q.copy()
         weight = np.where(sel_valid, weight, 0.0)
+        checked, checked_flagged = sel_ids, flagged
+        if cfg.select_unflagged:
+            # unflagged first, each group in link order (the column order); keep n
+            again = np.argsort(flagged | ~sel_valid, axis=1, kind="stable")[:, :n]
+            sel_valid = sel_valid[rows, again]
+            sel_ids = sel_ids[rows, again]
+            sel_pos = sel_pos[rows, again]
+            sel_range = sel_range[rows, again]
+            sel_sigma = sel_sigma[rows, again]
+            weight = weight[rows, again]
+            flagged = flagged[rows, again]
+            if sel_cov is not None:
+                sel_cov = sel_cov[rows, again]
+                has_cov = has_cov[rows, again]
 
         # Refinement (Algorithm 1) of the rows that kept a neighbour.
         position = np.empty((b, 3))
@@ -247,4 +274,4 @@ class SwarmNodes:
                 covariance[lonely] = prior_cov[lonely]
         self.position, self.covariance = position, covariance
         return SwarmStep(position.copy(), covariance.copy(), mode, sel_ids, weight, flagged,
-                         n_used, iterations, converged)
+                         n_used, iterations, converged, checked, checked_flagged)

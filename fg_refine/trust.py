@@ -6,7 +6,9 @@ the previous refined position):
     eps_ij  = | ||p_ref - p^_j|| - d^_ij | / sigma_d,ij          normalised range mismatch
     s_ij    = exp(-eps_ij^2 / (2 lambda^2))                       instantaneous trust
     sbar_ij = eta sbar_ij(t-1) + (1 - eta) s_ij                    EMA, sbar(-1) = initial
-    j in F_i(t)  iff  sbar_ij < s_min                              flagged
+    j in F_i(t)  iff  sbar_ij < s_min                              flagged (published rule)
+    nbar_ij = eta_n nbar_ij(t-1) + (1 - eta_n) eps_ij^2            smoothed NIS, nbar(-1) = 1
+    j in F_i(t)  iff  nbar_ij > nis_limit                          flagged (``nis`` rule)
     omega_ij = q_ij sbar_ij,  and 0 for j in F_i(t)                influence weight
 """
 
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from . import _validation as v
 from .config import TrustConfig
@@ -29,8 +31,8 @@ __all__ = ["TrustTracker", "TrustUpdate"]
 class TrustUpdate:
     """What one trust update found, keyed by neighbour id (the neighbours of that update).
 
-    ``residuals`` eps (sigmas), ``scores`` s, ``smoothed`` sbar, ``weights`` omega and the
-    ``flagged`` set F_i(t).
+    ``residuals`` eps (sigmas), ``scores`` s, ``smoothed`` sbar, ``weights`` omega, the
+    ``flagged`` set F_i(t) and, for the ``nis`` flag rule, ``nis`` nbar (else empty).
     """
 
     residuals: Mapping[NeighbourId, float]
@@ -38,6 +40,7 @@ class TrustUpdate:
     smoothed: Mapping[NeighbourId, float]
     weights: Mapping[NeighbourId, float]
     flagged: frozenset[NeighbourId]
+    nis: Mapping[NeighbourId, float] = field(default_factory=dict)
 
 
 class TrustTracker:
@@ -54,6 +57,7 @@ class TrustTracker:
             raise FgRefineError(f"config must be a TrustConfig or None, got {config!r}")
         self.config = config
         self._sbar: dict[NeighbourId, float] = {}
+        self._nbar: dict[NeighbourId, float] = {}
 
     def smoothed(self, neighbour_id: NeighbourId) -> float:
         """Current sbar of a neighbour (``initial`` if never checked; 1 with trust disabled)."""
@@ -70,8 +74,10 @@ class TrustTracker:
         """Drop one neighbour's trust memory, or everyone's when called without an id."""
         if neighbour_id is None:
             self._sbar.clear()
+            self._nbar.clear()
         else:
             self._sbar.pop(neighbour_id, None)
+            self._nbar.pop(neighbour_id, None)
 
     def update(self, reference: Iterable[float], neighbours: Iterable[Neighbour],
                reference_covariance=None) -> TrustUpdate:
@@ -94,6 +100,8 @@ class TrustTracker:
         smoothed: dict[NeighbourId, float] = {}
         weights: dict[NeighbourId, float] = {}
         flagged: set[NeighbourId] = set()
+        nis: dict[NeighbourId, float] = {}
+        by_nis = cfg.enabled and cfg.flag_rule == "nis"
         for nb in items:
             diff = ref - nb.position
             scale = nb.range_sigma
@@ -114,11 +122,19 @@ class TrustTracker:
             else:
                 sbar = 1.0
             smoothed[nb.id] = sbar
-            if cfg.enabled and sbar < cfg.s_min:
+            if by_nis:
+                nbar = (cfg.nis_eta * self._nbar.get(nb.id, 1.0)
+                        + (1.0 - cfg.nis_eta) * eps * eps)
+                self._nbar[nb.id] = nbar
+                nis[nb.id] = nbar
+                bad = nbar > cfg.nis_limit
+            else:
+                bad = cfg.enabled and sbar < cfg.s_min
+            if bad:
                 flagged.add(nb.id)
                 weights[nb.id] = 0.0
             else:
                 weights[nb.id] = nb.weight * sbar
-        return TrustUpdate(residuals, scores, smoothed, weights, frozenset(flagged))
+        return TrustUpdate(residuals, scores, smoothed, weights, frozenset(flagged), nis)
 
 

@@ -55,7 +55,8 @@ COLUMNS = {
     "n_used": "neighbours with weight > 0 in the graph",
     "n_flagged": "selected neighbours flagged by trust",
     "n_flagged_malicious": "of those, truly malicious",
-    "n_selected": "neighbours kept by selection (checked by trust)",
+    "n_selected": "neighbours checked by trust (those kept by selection; every fresh message "
+                  "with NodeConfig.select_unflagged)",
     "n_selected_malicious": "of those, truly malicious",
     "refined_nees": "NEES (p^ - p)^T Sigma^-1 (p^ - p) of the refined state (chi-square, 3 dof "
                     "if consistent)",
@@ -75,8 +76,11 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
     trust = base.trust if rf.trust else base.trust.replace(enabled=False)
     if rf.residual_scale:
         trust = trust.replace(residual_scale=rf.residual_scale)
+    if rf.trust_flag_rule:
+        trust = trust.replace(flag_rule=rf.trust_flag_rule)
     for key, field_name in (("trust_lambda", "lam"), ("trust_eta", "eta"),
-                            ("trust_initial", "initial")):
+                            ("trust_initial", "initial"), ("trust_nis_eta", "nis_eta"),
+                            ("trust_nis_limit", "nis_limit")):
         if getattr(rf, key) != -1.0:
             trust = trust.replace(**{field_name: float(getattr(rf, key))})
     refine = base.refine
@@ -87,11 +91,14 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
     if rf.unreported_variance_m2 >= 0:
         refine = refine.replace(unreported_variance_m2=float(rf.unreported_variance_m2))
     links = scenario.links
-    extra = {}
-    if rf.loss_prior:
-        extra = {"loss_prior": rf.loss_prior,
-                 "loss_speed_mps": scenario.motion.speed_clip_mps,  # per axis
-                 "default_dt_s": scenario.world.dt_s}
+    extra = {"loss_prior": rf.loss_prior} if rf.loss_prior else {}
+    if extra.get("loss_prior", base.loss_prior) == "motion":
+        # the preset's speed unless the scenario names one; the scenario's epoch length
+        extra["default_dt_s"] = scenario.world.dt_s
+        if rf.loss_speed_mps > 0:
+            extra["loss_speed_mps"] = float(rf.loss_speed_mps)
+    if rf.select_unflagged:
+        extra["select_unflagged"] = rf.select_unflagged == "true"
     return base.replace(refine=refine, trust=trust, max_neighbours=links.max_neighbours,
                         min_quality=links.min_quality, max_age_s=links.max_age_s, **extra)
 
@@ -366,14 +373,16 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
                               Candidates(ids, c_pos, c_rng, c_sig, c_q, c_stamp, c_cov), now=now)
             ref_pos, ref_cov, mode = step.position, step.covariance, step.mode
             n_used = step.n_used
-            flagged_ids = np.where(step.flagged, step.selected, -1)
+            flagged_ids = np.where(step.checked_flagged, step.checked, -1)
+            checked_ids = step.checked
             selected_ids = step.selected
         else:
             ref_pos = np.full((b, 3), np.nan)
             ref_cov = np.full((b, 3, 3), np.nan)
             mode = np.full(b, 3, dtype=np.int8)
             n_used = np.zeros(b, dtype=np.int64)
-            flagged_ids = np.full((b, lk.max_neighbours), -1, dtype=np.int64)
+            flagged_ids = np.full((b, width), -1, dtype=np.int64)
+            checked_ids = np.full((b, width), -1, dtype=np.int64)
             selected_ids = np.full((b, lk.max_neighbours), -1, dtype=np.int64)
             bounds = np.concatenate([[0], np.cumsum(counts)])
             for k in np.flatnonzero(flat_honest):
@@ -391,6 +400,7 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
                 for slot_k, fid in enumerate(sorted(st.flagged)):
                     flagged_ids[k, slot_k] = fid
                 selected_ids[k, :len(st.selected)] = st.selected
+                checked_ids[k, :len(st.checked)] = st.checked
 
         ref_pos = ref_pos.reshape(r_count, n, 3)
         ref_cov = ref_cov.reshape(r_count, n, 3, 3)
@@ -418,11 +428,13 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         o["n_used"][:] = np.where(h, n_used.reshape(r_count, n), np.nan)
         o["n_flagged"][:] = np.where(h, flagged_valid.sum(1).reshape(r_count, n), np.nan)
         o["n_flagged_malicious"][:] = np.where(h, flagged_bad.sum(1).reshape(r_count, n), np.nan)
+        chk_valid = checked_ids >= 0
+        chk_bad = chk_valid & malicious[run_idx[:, None], np.maximum(checked_ids, 0)]
+        o["n_selected"][:] = np.where(h, chk_valid.sum(1).reshape(r_count, n), np.nan)
+        o["n_selected_malicious"][:] = np.where(h, chk_bad.sum(1).reshape(r_count, n), np.nan)
         sel_valid = selected_ids >= 0
         sel = np.maximum(selected_ids, 0)
         sel_bad = sel_valid & malicious[run_idx[:, None], sel]
-        o["n_selected"][:] = np.where(h, sel_valid.sum(1).reshape(r_count, n), np.nan)
-        o["n_selected_malicious"][:] = np.where(h, sel_bad.sum(1).reshape(r_count, n), np.nan)
         err = (ref_pos - pos).reshape(b, 3)
         safe_cov = np.where(flat_honest[:, None, None], ref_cov.reshape(b, 3, 3), np.eye(3))
         try:

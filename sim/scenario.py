@@ -221,13 +221,16 @@ class Adversary:
 class Refine:
     """The estimator every UAV runs: ``preset`` (``paper`` or ``default``) and whether trust
     (Algorithm 3) is on; ``trust = false`` is the "no trust" arm (omega = q). The other keys,
-    when given, override the preset's value of the same fg_refine option: ``kernel``
-    (RefineConfig.kernel), ``neighbour_uncertainty`` (RefineConfig), ``residual_scale``
-    (TrustConfig), ``loss_prior`` (NodeConfig; the motion model uses the scenario's
-    ``motion.speed_clip_mps`` as the speed), ``unreported_variance_m2`` (RefineConfig; -1 leaves
-    the preset's), ``trust_lambda``, ``trust_eta``, ``trust_initial`` (TrustConfig.lam, eta,
-    initial; -1 leaves the preset's). Values out of an option's own range are refused by
-    fg_refine when the node is made."""
+    when given, override the preset's value of the same fg_refine option (empty strings and -1
+    leave the preset's):
+
+    - RefineConfig: ``kernel``, ``neighbour_uncertainty``, ``unreported_variance_m2``;
+    - TrustConfig: ``residual_scale``, ``trust_flag_rule`` (flag_rule), ``trust_lambda`` (lam),
+      ``trust_eta`` (eta), ``trust_initial`` (initial), ``trust_nis_eta``, ``trust_nis_limit``;
+    - NodeConfig: ``loss_prior``, ``loss_speed_mps`` (m/s per axis), ``select_unflagged``
+      ("true" or "false").
+
+    Values out of an option's own range are refused by fg_refine when the node is made."""
 
     preset: str = "paper"
     trust: bool = True
@@ -239,9 +242,14 @@ class Refine:
     trust_lambda: float = -1.0
     trust_eta: float = -1.0
     trust_initial: float = -1.0
+    trust_flag_rule: str = ""
+    loss_speed_mps: float = -1.0
+    select_unflagged: str = ""
+    trust_nis_eta: float = -1.0
+    trust_nis_limit: float = -1.0
 
     def __post_init__(self) -> None:
-        from fg_refine.config import KERNELS, NEIGHBOUR_UNCERTAINTY, RESIDUAL_SCALES
+        from fg_refine.config import FLAG_RULES, KERNELS, NEIGHBOUR_UNCERTAINTY, RESIDUAL_SCALES
 
         _check(isinstance(self.unreported_variance_m2, float | int)
                and not isinstance(self.unreported_variance_m2, bool)
@@ -249,7 +257,8 @@ class Refine:
                "refine.unreported_variance_m2", self.unreported_variance_m2,
                ">= 0 (or left out for the preset's)")
         for key, high in (("trust_lambda", math.inf), ("trust_eta", 1.0),
-                          ("trust_initial", 1.0)):
+                          ("trust_initial", 1.0), ("trust_nis_eta", 1.0),
+                          ("trust_nis_limit", math.inf), ("loss_speed_mps", math.inf)):
             value = getattr(self, key)
             ok = isinstance(value, float | int) and not isinstance(value, bool) and (
                 value == -1.0 or 0.0 <= value <= high)
@@ -258,6 +267,8 @@ class Refine:
         _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
         for key, options in (("kernel", KERNELS), ("neighbour_uncertainty", NEIGHBOUR_UNCERTAINTY),
                              ("residual_scale", RESIDUAL_SCALES),
+                             ("trust_flag_rule", FLAG_RULES),
+                             ("select_unflagged", ("true", "false")),
                              ("loss_prior", ("scale", "motion"))):
             value = getattr(self, key)
             _check(value == "" or value in options, f"refine.{key}", value,

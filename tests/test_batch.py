@@ -112,7 +112,8 @@ def test_swarm_nodes_match_uav_nodes_over_epochs():
             trust=fr.TrustConfig(enabled=False), no_neighbour_rule="prior", max_neighbours=3,
             min_quality=0.3, sigma_max_m2=40.0), fr.NodeConfig(
             refine=fr.RefineConfig(neighbour_uncertainty="inflate"),
-            trust=fr.TrustConfig(residual_scale="full"))):
+            trust=fr.TrustConfig(residual_scale="full", flag_rule="score")),
+            fr.NodeConfig(max_neighbours=3, trust=fr.TrustConfig(nis_limit=1.5))):
         truth = rng.uniform(0, 40, (b, 3))
         init_cov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
         init = truth + rng.normal(0, 2, (b, 3))
@@ -151,7 +152,10 @@ def test_swarm_nodes_match_uav_nodes_over_epochs():
                 assert [i for i in out.selected[k] if i >= 0] == list(ref.selected)
                 flagged = {int(i) for i, f in zip(out.selected[k], out.flagged[k], strict=True)
                            if f}
-                assert flagged == set(ref.flagged)
+                assert flagged <= set(ref.flagged)
+                assert [i for i in out.checked[k] if i >= 0] == list(ref.checked)
+                assert {int(i) for i, f in zip(out.checked[k], out.checked_flagged[k],
+                                               strict=True) if f} == set(ref.flagged)
                 for i, w in zip(out.selected[k], out.weight[k], strict=True):
                     if i >= 0:
                         assert w == pytest.approx(ref.weights[int(i)], rel=1e-6, abs=1e-12)

@@ -18,7 +18,8 @@ def honest(truth_me, j, pos, sigma=0.3, q=0.8, rng=None, stamp=None):
 
 
 def test_loss_uses_previous_state_inflated_by_gamma_loss():
-    node = fr.UavNode(fr.NodeConfig(gamma_loss=200.0), initial=fr.Prior([1.0, 2.0, 3.0], COV))
+    cfg = fr.NodeConfig(loss_prior="scale", gamma_loss=200.0)
+    node = fr.UavNode(cfg, initial=fr.Prior([1.0, 2.0, 3.0], COV))
     step = node.step(None, [])
     assert step.mode == "loss"
     np.testing.assert_array_equal(step.prior.position, [1.0, 2.0, 3.0])
@@ -66,13 +67,16 @@ def test_trust_reference_is_previous_state_when_fix_missing():
     assert step.weights[1] == pytest.approx(0.8 * (0.8 * 0.8 + 0.2 * 1.0))
 
 
-def test_spoofer_is_flagged_and_excluded_and_trust_beats_no_trust():
+@pytest.mark.parametrize("flag_rule", ["score", "nis"])
+def test_spoofer_is_flagged_and_excluded_and_trust_beats_no_trust(flag_rule):
     rng = np.random.default_rng(5)
     truth = np.array([25.0, 25.0, 25.0])
     offsets = np.array([[8, 0, 0], [-7, 2, 0], [0, 9, 1], [1, -8, 2], [0, 1, 9], [2, 0, -8.0]])
     errors = {}
     for enabled in (True, False):
-        cfg = fr.NodeConfig(trust=fr.TrustConfig(enabled=enabled))
+        # neighbours report no covariance here; the core's RefineConfig takes them as exact
+        cfg = fr.NodeConfig(trust=fr.TrustConfig(enabled=enabled, flag_rule=flag_rule),
+                            refine=fr.RefineConfig())
         node = fr.UavNode(cfg, initial=fr.Prior(truth, COV))
         rng = np.random.default_rng(5)
         errs = []
@@ -94,7 +98,7 @@ def test_spoofer_is_flagged_and_excluded_and_trust_beats_no_trust():
 
 def test_stale_messages_are_dropped_and_budget_applies():
     truth = np.zeros(3)
-    node = fr.UavNode(fr.NodeConfig(max_neighbours=2, max_age_s=1.5))
+    node = fr.UavNode(fr.NodeConfig(max_neighbours=2, max_age_s=1.5, select_unflagged=False))
     nbs = [
         honest(truth, 1, [5.0, 0, 0], q=0.9, stamp=3.0),  # age 2 s: stale
         honest(truth, 2, [0, 5.0, 0], q=0.5, stamp=4.0),
@@ -110,7 +114,7 @@ def test_stale_messages_are_dropped_and_budget_applies():
 
 def test_state_persists_between_steps():
     truth = np.array([1.0, 1.0, 1.0])
-    node = fr.UavNode(initial=fr.Prior(truth, COV))
+    node = fr.UavNode(fr.NodeConfig(loss_prior="scale"), initial=fr.Prior(truth, COV))
     nbs = [honest(truth, j, truth + d) for j, d in enumerate(np.eye(3) * 6)]
     first = node.step(fr.Prior(truth + 1.0, COV), nbs)
     assert node.state is first.state
@@ -129,3 +133,34 @@ def test_motion_loss_prior_grows_additively_with_elapsed_time():
     np.testing.assert_allclose(step.prior.covariance, COV + 29.0 * np.eye(3))
     no_clock = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], COV)).step(None, [])
     np.testing.assert_allclose(no_clock.prior.covariance, COV + 4.0 * np.eye(3))  # 1 s default
+
+
+def test_select_unflagged_checks_every_fresh_message_and_gives_the_budget_to_unflagged():
+    truth = np.zeros(3)
+    cfg = fr.NodeConfig(max_neighbours=2, select_unflagged=True, refine=fr.RefineConfig())
+    node = fr.UavNode(cfg)
+    good = [honest(truth, 2, [0, 5.0, 0], q=0.5), honest(truth, 3, [0, 0, 5.0], q=0.6)]
+    # neighbour 1 has the best link and lies by 30 m in range: flagged by its first check
+    liar = fr.Neighbour(1, [5.0, 0, 0], 35.0, 0.3, 0.9)
+    step = node.step(fr.Prior(truth, 0.01 * np.eye(3)), [liar, *good])
+    assert step.checked == (1, 3, 2)          # all three checked, best link first
+    assert step.flagged == frozenset({1})
+    assert step.selected == (3, 2)            # the budget of 2 goes to the unflagged ones
+    assert set(step.weights) == {2, 3} and set(step.state.used) == {2, 3}
+    assert set(node.trust.memory) == {1, 2, 3}
+    # with the published order the liar takes a slot (at weight 0) and neighbour 2 is dropped
+    old = fr.UavNode(cfg.replace(select_unflagged=False)).step(
+        fr.Prior(truth, 0.01 * np.eye(3)), [liar, *good])
+    assert old.selected == (1, 3) and old.weights[1] == 0.0 and old.checked == (1, 3)
+
+
+def test_default_and_paper_presets_differ_only_where_documented():
+    d, p = fr.NodeConfig(), fr.NodeConfig.paper()
+    assert (d.loss_prior, d.select_unflagged, p.loss_prior, p.select_unflagged) == (
+        "motion", True, "scale", False)
+    assert (d.trust.flag_rule, d.trust.residual_scale) == ("nis", "full")
+    assert (p.trust.flag_rule, p.trust.residual_scale) == ("score", "range")
+    assert d.refine.neighbour_uncertainty == "inflate" and d.refine.unreported_variance_m2 == 100
+    assert p.refine.neighbour_uncertainty == "exact" and p.refine.unreported_variance_m2 == 0
+    # the core's refine default inflates by reported covariances only: silence means exact
+    assert fr.RefineConfig().unreported_variance_m2 == 0.0

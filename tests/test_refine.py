@@ -249,13 +249,16 @@ def test_inflate_adds_the_neighbours_covariance_on_the_line_of_sight():
     cov = np.diag([1.0, 4.0, 9.0])  # along x (the line of sight): 1 m^2
     nb = fr.Neighbour("a", [10.0, 0.0, 0.0], 8.0, 1.0, covariance=cov)
     inflated = fr.refine_uav(prior, [nb], fr.RefineConfig(neighbour_uncertainty="inflate"))
-    same = fr.refine_uav(prior, [fr.Neighbour("a", [10.0, 0, 0], 8.0, np.sqrt(2.0))])
+    same = fr.refine_uav(prior, [fr.Neighbour("a", [10.0, 0, 0], 8.0, np.sqrt(2.0))],
+                         fr.RefineConfig(neighbour_uncertainty="exact"))
     np.testing.assert_allclose(inflated.position, same.position, atol=1e-12)
     np.testing.assert_allclose(inflated.covariance, same.covariance, atol=1e-12)
     # by hand: minimise x^2/4 + (2 - x)^2 / 2 -> x = 4/3
     np.testing.assert_allclose(inflated.position, [4.0 / 3.0, 0, 0], atol=1e-9)
-    exact = fr.refine_uav(prior, [nb])  # the default treats the neighbour as exact
+    exact = fr.refine_uav(prior, [nb], fr.RefineConfig(neighbour_uncertainty="exact"))
     np.testing.assert_allclose(exact.position, [1.6, 0, 0], atol=1e-9)
+    # the default inflates by a reported covariance
+    np.testing.assert_allclose(fr.refine_uav(prior, [nb]).position, inflated.position, atol=0)
 
 
 def test_inflate_batch_matches_gtsam_path():

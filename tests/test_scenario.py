@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+import fg_refine as fr
 import sim
 
 
@@ -80,8 +81,18 @@ def test_refine_overrides_reach_the_node_config():
     cfg = sim.node_config(s)
     assert cfg.refine.kernel == "cauchy" and cfg.refine.neighbour_uncertainty == "inflate"
     assert cfg.refine.unreported_variance_m2 == 100.0
-    assert cfg.loss_prior == "motion" and cfg.loss_speed_mps == 3.0
+    assert cfg.loss_prior == "motion" and cfg.loss_speed_mps == fr.NodeConfig().loss_speed_mps
     assert cfg.trust.residual_scale == "full"
+    more = sim.node_config(sim.Scenario.paper().with_(refine={
+        "trust_flag_rule": "nis", "trust_nis_eta": 0.7, "trust_nis_limit": 4.0,
+        "loss_prior": "motion", "loss_speed_mps": 2.5, "select_unflagged": "true"}))
+    assert (more.trust.flag_rule, more.trust.nis_eta, more.trust.nis_limit) == ("nis", 0.7, 4.0)
+    assert (more.loss_speed_mps, more.select_unflagged) == (2.5, True)
+    assert more.refine == fr.RefineConfig.paper()  # the paper preset otherwise
+    assert sim.node_config(sim.Scenario.paper().with_(refine={"preset": "default"})).refine \
+        == fr.NodeConfig().refine
+    with pytest.raises(sim.ScenarioError, match=r"refine\.select_unflagged must be one of"):
+        sim.Refine(select_unflagged="yes")
     plain = sim.node_config(sim.Scenario.paper())
     assert plain == sim.node_config(sim.Scenario.paper().with_(refine={"kernel": ""}))
     with pytest.raises(sim.ScenarioError, match=r"refine\.kernel must be one of"):

@@ -118,7 +118,7 @@ def test_node_config_follows_preset_trust_and_links():
     cfg = sim.node_config(s)
     assert cfg.max_neighbours == 4 and not cfg.trust.enabled
     assert cfg.refine == fr.RefineConfig.paper()
-    assert sim.node_config(s.with_(refine={"preset": "default"})).refine == fr.RefineConfig()
+    assert sim.node_config(s.with_(refine={"preset": "default"})).refine == fr.NodeConfig().refine
 
 
 def test_rssi_link_model_runs_and_drops_weak_links():

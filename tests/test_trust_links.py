@@ -50,7 +50,7 @@ def test_liar_is_flagged_after_seven_epochs_and_recovers():
 
 
 def test_trust_memory_persists_for_absent_neighbours_and_can_be_forgotten():
-    tracker = fr.TrustTracker()
+    tracker = fr.TrustTracker(fr.TrustConfig.paper())
     tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 20.0)])
     low = tracker.smoothed(1)
     tracker.update([0.0, 0.0, 0.0], [nb(2, [0.0, 10.0, 0.0], 10.0)])
@@ -132,5 +132,32 @@ def test_full_residual_scale_counts_both_uncertainties():
     out = tracker.update([0.0, 0.0, 0.0], [nb], reference_covariance=ref_cov)
     # eps = |10 - 13| / sqrt(1 + 3 + 2) = 3 / sqrt(6)
     assert out.residuals[1] == pytest.approx(3.0 / math.sqrt(6.0), rel=1e-12)
-    published = fr.TrustTracker().update([0.0, 0.0, 0.0], [nb], reference_covariance=ref_cov)
+    published = fr.TrustTracker(fr.TrustConfig.paper()).update([0.0, 0.0, 0.0], [nb], reference_covariance=ref_cov)
     assert published.residuals[1] == pytest.approx(3.0)  # range scale: the covariances ignored
+
+
+def test_nis_rule_by_hand_and_recovery():
+    cfg = fr.TrustConfig(flag_rule="nis", nis_eta=0.5, nis_limit=3.0, residual_scale="range")
+    tracker = fr.TrustTracker(cfg)
+    # range sigma 1 m, reference at the origin, neighbour at 10 m: eps = |10 - r|
+    out = tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 13.0, sigma=1.0)])
+    # nbar = 0.5 * 1 + 0.5 * 9 = 5 > 3: flagged at once
+    assert out.nis[1] == pytest.approx(5.0) and out.flagged == frozenset({1})
+    assert out.weights[1] == 0.0
+    out = tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 10.0, sigma=1.0)])
+    assert out.nis[1] == pytest.approx(2.5) and out.flagged == frozenset()  # honest again
+    # sbar follows the published EMA alongside: 0.6 * (0.6 * 0.5 + 0.4 e^-4.5) + 0.4 * 1
+    s1 = 0.6 * 0.5 + 0.4 * math.exp(-9.0 / 2.0)
+    assert out.smoothed[1] == pytest.approx(0.6 * s1 + 0.4)
+    assert out.weights[1] == pytest.approx(0.6 * s1 + 0.4)
+    # an honest neighbour with a 2-sigma residual every epoch stays below a limit of 5
+    calm = fr.TrustTracker(cfg.replace(nis_limit=5.0))
+    for _ in range(30):
+        out = calm.update([0.0, 0.0, 0.0], [nb(2, [10.0, 0.0, 0.0], 12.0, sigma=1.0)])
+    assert out.nis[2] == pytest.approx(4.0, rel=1e-6) and not out.flagged
+
+
+def test_score_rule_reports_no_nis():
+    out = fr.TrustTracker(fr.TrustConfig.paper()).update(
+        [0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 13.0)])
+    assert out.nis == {}
