@@ -133,6 +133,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adversary model of the sweep rows (default spoofing)")
     p.set_defaults(handler=cmd_compare)
 
+    p = sub.add_parser("replay", help="replay real UWB recordings: murp (3 quadrotors) or plaza "
+                       "(robot and beacons)")
+    p.add_argument("dataset", choices=("murp", "plaza"), help="which recording format")
+    p.add_argument("--data", type=Path, required=True, metavar="PATH",
+                   help="murp: the folder holding one folder per trial; plaza: Plaza1_.mat")
+    p.add_argument("--trials", default=None,
+                   help="murp: comma-separated trial folders (default: all in --data)")
+    p.add_argument("--presets", default=None,
+                   help="murp: presets (default paper,default); plaza: methods (default "
+                   "paper,default,default+huber,default+bias)")
+    p.add_argument("--runs", type=_positive_int, default=10,
+                   help="murp: seeds of synthetic fixes per trial (default 10)")
+    p.add_argument("--seed", type=_seed, default=1, help="master seed (default 1)")
+    p.add_argument("--fix-sigma", type=float, default=1.0, metavar="M",
+                   help="murp: synthetic fix noise per axis, metres (default 1.0)")
+    p.add_argument("--spoofer", action="store_true",
+                   help="murp: also replay with one vehicle spoofing (drawn per seed)")
+    p.add_argument("--no-calibration", action="store_true",
+                   help="murp: use ranges as measured (default: bias and sigma per pair from "
+                   "the other trials)")
+    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                   help="output directory (default: results)")
+    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+                   help="figure format (default: png)")
+    p.add_argument("--quiet", action="store_true", help="no summary printout")
+    p.set_defaults(handler=cmd_replay)
+
     p = sub.add_parser("spread", help="set several reproduce outputs beside the published numbers")
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR",
                    help="output directories of `fg-refine reproduce` (different --seed)")
@@ -270,6 +297,57 @@ def cmd_compare(args, out: Path) -> list[Path]:
         print(table.drop(columns="meaning").to_string(index=False,
                                                       float_format=lambda v: f"{v:.3f}"))
     return [write_csv(table, out / "compare.csv")]
+
+
+def cmd_replay(args, out: Path) -> list[Path]:
+    from sim import realdata as rd
+
+    from . import replay as rp
+
+    names = [x.strip() for x in args.presets.split(",") if x.strip()] if args.presets else None
+    written: list[Path] = []
+    if args.dataset == "murp":
+        presets = names or ["paper", "default"]
+        bad = [x for x in presets if x not in sim.PRESETS]
+        if bad:
+            raise UsageError(f"fg-refine replay murp: unknown preset {bad[0]!r}; presets are "
+                             f"{', '.join(sim.PRESETS)}")
+        if not args.fix_sigma > 0:
+            raise UsageError("fg-refine replay: --fix-sigma must be positive")
+        trials = rd.load_murp(args.data, args.trials.split(",") if args.trials else None)
+        rows = rp.replay_murp(trials, presets, args.runs, args.seed, args.fix_sigma,
+                              calibrate=not args.no_calibration)
+        if args.spoofer:
+            rows = pd.concat([rows, rp.replay_murp(trials, presets, args.runs, args.seed,
+                                                   args.fix_sigma, spoofer=True,
+                                                   calibrate=not args.no_calibration)],
+                             ignore_index=True)
+        summary = rp.murp_summary(rows)
+        written.append(write_csv(rows, out / "replay_murp.csv"))
+        for trial in trials:
+            written.append(save_figure(rp.murp_error_figure(rows[rows.attack == "none"], trial),
+                                       out / f"replay_murp_{trial}_error.{args.format}",
+                                       args.format))
+            written.append(save_figure(rp.murp_trajectory_figure(rows[rows.attack == "none"],
+                                                                 trial),
+                                       out / f"replay_murp_{trial}_xy.{args.format}",
+                                       args.format))
+    else:
+        methods = names or list(rd.PLAZA_METHODS)
+        bad = [x for x in methods if x not in rd.PLAZA_METHODS]
+        if bad:
+            raise UsageError(f"fg-refine replay plaza: unknown method {bad[0]!r}; methods are "
+                             f"{', '.join(rd.PLAZA_METHODS)}")
+        data = rd.load_plaza(args.data)
+        rows = rp.replay_plaza_all(data, methods)
+        summary = rp.plaza_summary(rows)
+        written.append(write_csv(rows, out / "replay_plaza.csv"))
+        written.append(save_figure(rp.plaza_figure(rows, data.beacons),
+                                   out / f"replay_plaza.{args.format}", args.format))
+    written.append(write_csv(summary, out / "replay_summary.csv"))
+    if not args.quiet:
+        print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return written
 
 
 def cmd_spread(args, out: Path) -> list[Path]:

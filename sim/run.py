@@ -214,9 +214,15 @@ def _pairs(pos: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray, np
 
 def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int = 0,
                       messages: list | None = None, backend: str = "batch",
-                      cramer_rao: bool = True) -> pd.DataFrame:
+                      cramer_rao: bool = True, world=None) -> pd.DataFrame:
     """Simulate ``len(seeds)`` runs of one scenario stepped together; run r uses ``seeds[r]``
-    and gets run index ``run_offset + r``. The rows equal those of ``run`` for each seed."""
+    and gets run index ``run_offset + r``. The rows equal those of ``run`` for each seed.
+
+    ``world``: a recorded world (``sim.realdata.RecordedWorld``) instead of the simulated
+    motion and ranging: its ``truth`` (T, N, 3) m is every run's truth and ``ranges(t)`` gives
+    the measured ranges of epoch t; the scenario's world section must match its shape, and the
+    scenario still supplies the fixes, links, adversary and estimator. Each seed then draws its
+    own fixes, initial states and attackers over the same recording."""
     if not isinstance(scenario, Scenario):
         raise fr.FgRefineError(f"scenario must be a sim.Scenario, got {scenario!r}")
     if backend not in BACKENDS:
@@ -226,6 +232,10 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         raise fr.FgRefineError("seeds must not be empty")
     w, fx, lk = scenario.world, scenario.fixes, scenario.links
     n, epochs, dt, r_count = w.n_uavs, w.epochs, w.dt_s, len(seeds)
+    if world is not None and world.truth.shape != (epochs, n, 3):
+        raise fr.FgRefineError(
+            f"the recorded world has truth of shape {world.truth.shape}; the scenario's world "
+            f"section asks for ({epochs}, {n}, 3) (epochs, n_uavs, 3)")
     draws = [RunDraws(scenario, s) for s in seeds]
     attacks = [make_attack(scenario.adversary) for _ in seeds]
     links = [_Links(scenario) for _ in seeds]
@@ -241,6 +251,9 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
     honest = ~malicious
     cohort = np.stack([d.cohort for d in draws])
     init = np.stack([d.initial for d in draws])
+    if world is not None:  # the same initial errors, around the recorded start
+        pos = np.repeat(world.truth[0][None], r_count, axis=0)
+        init = init - np.stack([d.truth0 for d in draws]) + pos
     init_cov = _cov_diag(scale, fx.vertical_factor)
     accel = np.stack([d.accel for d in draws])           # (R, T, N, 3)
     fix_noise = np.stack([d.fix_noise for d in draws])
@@ -270,10 +283,14 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
     out["cohort"][:] = cohort[:, None, :]
 
     for t in range(epochs):
-        vel += accel[:, t]
-        np.clip(vel, -scenario.motion.speed_clip_mps, scenario.motion.speed_clip_mps, out=vel)
-        pos += vel * dt
-        reflect(pos, vel, w.box_m)
+        if world is None:
+            vel += accel[:, t]
+            np.clip(vel, -scenario.motion.speed_clip_mps, scenario.motion.speed_clip_mps,
+                    out=vel)
+            pos += vel * dt
+            reflect(pos, vel, w.box_m)
+        else:
+            pos = np.repeat(world.truth[t][None], r_count, axis=0)
         cold_window = t < fx.cold_epochs
         s_eff = scale * (fx.cold_factor if cold_window else 1.0)
         fix_pos = pos + fix_noise[:, t] * np.stack([s_eff, s_eff, fx.vertical_factor * s_eff], -1)
@@ -285,14 +302,22 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         baseline = np.where(available[..., None], fix_pos, baseline)
 
         # Messages: every ordered in-range pair, per run, in (run, i, j) order.
-        run_of, i, j = _pairs(pos, lk.radius_m)
+        if world is None:
+            run_of, i, j = _pairs(pos, lk.radius_m)
+        else:  # the recorded pairs of this epoch, the same in every run
+            wi, wj, w_range, w_sigma = world.ranges(t)
+            run_of = np.repeat(np.arange(r_count), wi.size)
+            i, j = np.tile(wi, r_count), np.tile(wj, r_count)
         diff = pos[run_of, i] - pos[run_of, j]
         dist = np.sqrt(np.einsum("pk,pk->p", diff, diff))
-        sig = range_sigma(dist, scenario)
         per_run = np.bincount(run_of, minlength=r_count)
-        noise = np.concatenate([d.rng["ranging"].normal(0.0, 1.0, per_run[r])
-                                for r, d in enumerate(draws)])
-        noisy = np.maximum(dist + noise * sig, 0.0)
+        if world is None:
+            sig = range_sigma(dist, scenario)
+            noise = np.concatenate([d.rng["ranging"].normal(0.0, 1.0, per_run[r])
+                                    for r, d in enumerate(draws)])
+            noisy = np.maximum(dist + noise * sig, 0.0)
+        else:
+            sig, noisy = np.tile(w_sigma, r_count), np.tile(w_range, r_count)
         spoof_pos = np.empty((r_count, n, 3))
         spoof_cov = None
         has_cov = np.zeros(r_count, dtype=bool)  # runs whose attack reports a covariance

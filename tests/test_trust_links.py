@@ -132,7 +132,8 @@ def test_full_residual_scale_counts_both_uncertainties():
     out = tracker.update([0.0, 0.0, 0.0], [nb], reference_covariance=ref_cov)
     # eps = |10 - 13| / sqrt(1 + 3 + 2) = 3 / sqrt(6)
     assert out.residuals[1] == pytest.approx(3.0 / math.sqrt(6.0), rel=1e-12)
-    published = fr.TrustTracker(fr.TrustConfig.paper()).update([0.0, 0.0, 0.0], [nb], reference_covariance=ref_cov)
+    published = fr.TrustTracker(fr.TrustConfig.paper()).update([0.0, 0.0, 0.0], [nb],
+                                                             reference_covariance=ref_cov)
     assert published.residuals[1] == pytest.approx(3.0)  # range scale: the covariances ignored
 
 
