@@ -306,13 +306,14 @@ def replay_plaza(data: PlazaData, method: str = "default", range_sigma_m: float 
                  vertical_sigma_m: float = 0.01, bias_window: int = 50) -> pd.DataFrame:
     """Replay Plaza 1: one refinement per range, the beacon a neighbour at its surveyed position.
 
+    Truth and dead reckoning are interpolated linearly in time at each range's stamp.
     Prior at range k: the previous refined position moved by the odometry since, with covariance
     Sigma + q * s I_xy (q = ``odometry_var_m2_per_m``, s the distance travelled, m), z held at 0
     with ``vertical_sigma_m``. The beacon reports covariance 1e-6 m^2 I (surveyed, near exact).
     Methods
     (PLAZA_METHODS): a node preset, optionally a robust kernel, optionally an online bias
-    estimate b (the median of the last ``bias_window`` residuals r - ||p^ - beacon|| of ranges
-    already used, subtracted from each new range; truth is never read).
+    estimate b (the median of the last ``bias_window`` innovations r - ||p~ - beacon||, p~ the
+    prior mean, of ranges not flagged, subtracted from each new range; truth is never read).
 
     Returns one row per range: time_s, beacon, range_m, truth_x/y, dr_x/y, refined_x/y,
     dr_err, refined_err (m, planar), flagged, bias_m.
@@ -325,23 +326,24 @@ def replay_plaza(data: PlazaData, method: str = "default", range_sigma_m: float 
         cfg = cfg.replace(refine=cfg.refine.replace(kernel=kernel))
     # the prior is odometry, never a low-confidence fix; no inflation of a missing fix is used
     cfg = cfg.replace(max_age_s=math.inf)
-    dr = dead_reckoning(data)
-    gt = data.gt
+    drp, gt = dead_reckoning(data), data.gt
+    # odometry distance travelled up to each DRp row (DR row k ends at DRp row k + 1)
+    odo_m = np.r_[0.0, np.cumsum(data.dr[:, 1])][:drp.shape[0]]
+
+    def at(table: np.ndarray, col: int, t: float) -> float:  # linear in time, clamped
+        return float(np.interp(t, table[:, 0], table[:, col]))
+
     node_cov = np.diag([initial_sigma_m**2, initial_sigma_m**2, vertical_sigma_m**2])
-    state_pos = np.array([gt[0, 1], gt[0, 2], 0.0])
-    node = fr.UavNode(cfg, initial=fr.Prior(state_pos, node_cov))
+    node = fr.UavNode(cfg, initial=fr.Prior([gt[0, 1], gt[0, 2], 0.0], node_cov))
     residuals: list[float] = []
     rows = []
-    k_dr = 0  # dr rows consumed (dr[k_dr] is the last pose applied)
-    last_dr = dr[0, 1:3]
-    prior_cov = node_cov
-    # distance travelled up to each DRp row (DR row k ends at DRp row k + 1)
-    odo_m = np.r_[0.0, np.cumsum(data.dr[:, 1])]
+    t_prev = float(drp[0, 0])
     for t, _, beacon, rng_m in data.td:
-        k_new = max(int(np.searchsorted(dr[:, 0], t, side="right")) - 1, k_dr)
-        moved = dr[k_new, 1:3] - last_dr
-        travelled = float(odo_m[min(k_new, odo_m.size - 1)] - odo_m[min(k_dr, odo_m.size - 1)])
-        k_dr, last_dr = k_new, dr[k_new, 1:3]
+        t = float(t)
+        dr_xy = np.array([at(drp, 1, t), at(drp, 2, t)])
+        moved = dr_xy - [at(drp, 1, t_prev), at(drp, 2, t_prev)]
+        travelled = float(np.interp(t, drp[:, 0], odo_m) - np.interp(t_prev, drp[:, 0], odo_m))
+        t_prev = t
         state = node.state
         prior_pos = state.position + np.r_[moved, 0.0]
         prior_pos[2] = 0.0
@@ -352,17 +354,14 @@ def replay_plaza(data: PlazaData, method: str = "default", range_sigma_m: float 
         bias = float(np.median(residuals[-bias_window:])) if estimate_bias and residuals else 0.0
         bx, by = data.beacons[int(beacon)]
         nb = fr.Neighbour(int(beacon), [bx, by, 0.0], max(float(rng_m) - bias, 0.0),
-                          range_sigma_m, 1.0, covariance=1e-6 * np.eye(3), stamp=float(t))
-        step = node.step(fr.Prior(prior_pos, prior_cov), [nb], now=float(t))
+                          range_sigma_m, 1.0, covariance=1e-6 * np.eye(3), stamp=t)
+        step = node.step(fr.Prior(prior_pos, prior_cov), [nb], now=t)
         p = step.state.position
-        if estimate_bias and int(beacon) not in step.flagged:
-            residuals.append(float(rng_m) - math.hypot(p[0] - bx, p[1] - by))
-        g = int(np.clip(np.searchsorted(gt[:, 0], t), 0, gt.shape[0] - 1))
-        if g > 0 and abs(gt[g - 1, 0] - t) < abs(gt[g, 0] - t):
-            g -= 1
-        truth = gt[g, 1:3]
-        rows.append((t, int(beacon), float(rng_m), truth[0], truth[1], dr[k_dr, 1], dr[k_dr, 2],
-                     p[0], p[1], float(np.hypot(*(dr[k_dr, 1:3] - truth))),
+        if estimate_bias and int(beacon) not in step.flagged:  # the innovation, before the fit
+            residuals.append(float(rng_m) - math.hypot(prior_pos[0] - bx, prior_pos[1] - by))
+        truth = np.array([at(gt, 1, t), at(gt, 2, t)])
+        rows.append((t, int(beacon), float(rng_m), truth[0], truth[1], dr_xy[0], dr_xy[1],
+                     p[0], p[1], float(np.hypot(*(dr_xy - truth))),
                      float(np.hypot(*(p[:2] - truth))), int(beacon) in step.flagged, bias))
     return pd.DataFrame(rows, columns=["time_s", "beacon", "range_m", "truth_x", "truth_y",
                                        "dr_x", "dr_y", "refined_x", "refined_y", "dr_err",
