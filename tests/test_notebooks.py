@@ -11,8 +11,14 @@ from nbclient import NotebookClient
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
-@pytest.mark.parametrize("name", ["01_quickstart.ipynb", "02_reproduce_paper.ipynb"])
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.mark.parametrize("name", ["01_quickstart.ipynb", "02_reproduce_paper.ipynb",
+                                  "03_real_uwb.ipynb"])
 def test_notebook_runs(name, monkeypatch, tmp_path):
+    if name.startswith("03") and not (DATA / "murp").is_dir():
+        pytest.skip(f"real data not found at {DATA}")
     monkeypatch.setenv("FG_REFINE_RUNS", "3")
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     NotebookClient(nb, timeout=600, kernel_name="python3",
@@ -20,7 +26,7 @@ def test_notebook_runs(name, monkeypatch, tmp_path):
     outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
     images = [o for o in outputs if "image/png" in o.get("data", {})]
-    assert len(images) >= (1 if name.startswith("01") else 4)
+    assert len(images) >= {"01": 1, "02": 4, "03": 3}[name[:2]]
     if name.startswith("01"):
         text = "".join(o.get("text", "") for o in outputs)
         assert "flagged=[9]" in text  # the spoofer is caught
