@@ -211,6 +211,14 @@ class NodeConfig(_Validated):
         may have moved since, Sigma + (loss_speed_mps * dt)^2 I, with dt the time since the last
         step (``now`` differences; ``default_dt_s`` when unknown).
     loss_speed_mps, default_dt_s : for ``motion`` (m/s, s; > 0).
+    fuse_previous : False (published): a fix is the prior as it is. True: the fix (after
+        Algorithm 2's inflation) is fused with the previous state predicted to now, a Kalman
+        update with a random-walk motion model: P = Sigma^(t-1) + (process_speed_mps dt)^2 I,
+        K = P (P + Sigma~)^-1, prior mean p^(t-1) + K (p~ - p^(t-1)), covariance (I - K) P.
+    process_speed_mps : the random walk's speed per axis for ``fuse_previous`` (m/s, > 0).
+    neighbour_speed_mps : a reported covariance is grown by (neighbour_speed_mps age)^2 I, age
+        = now - the message's stamp (s), for the motion of the neighbour since it wrote the
+        message (m/s per axis, >= 0; 0: the report as it is, the published rule).
     select_unflagged : False (published): selection keeps the best n links and trust checks
         those n. True: trust checks every fresh message of good enough quality, and the budget n
         goes to the best links among the neighbours not flagged (flagged ones fill any slots
@@ -230,6 +238,9 @@ class NodeConfig(_Validated):
     loss_speed_mps: float = 6.0
     default_dt_s: float = 1.0
     select_unflagged: bool = True
+    fuse_previous: bool = False
+    process_speed_mps: float = 1.0
+    neighbour_speed_mps: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.refine, RefineConfig):
@@ -248,9 +259,12 @@ class NodeConfig(_Validated):
         v.choice("NodeConfig.loss_prior", self.loss_prior, ("scale", "motion"))
         v.real("NodeConfig.loss_speed_mps", self.loss_speed_mps, low=0.0, low_open=True)
         v.real("NodeConfig.default_dt_s", self.default_dt_s, low=0.0, low_open=True)
-        if not isinstance(self.select_unflagged, bool):
-            raise FgRefineError(
-                f"NodeConfig.select_unflagged must be a bool, got {self.select_unflagged!r}")
+        for name in ("select_unflagged", "fuse_previous"):
+            if not isinstance(getattr(self, name), bool):
+                raise FgRefineError(
+                    f"NodeConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        v.real("NodeConfig.process_speed_mps", self.process_speed_mps, low=0.0, low_open=True)
+        v.real("NodeConfig.neighbour_speed_mps", self.neighbour_speed_mps, low=0.0)
 
     @classmethod
     def paper(cls) -> NodeConfig:
@@ -260,4 +274,4 @@ class NodeConfig(_Validated):
         return cls(refine=RefineConfig.paper(), trust=TrustConfig.paper(), gamma_boot=50.0,
                    gamma_loss=200.0, sigma_max_m2=math.inf, max_age_s=1.5, max_neighbours=6,
                    min_quality=0.0, no_neighbour_rule="fix_or_previous", loss_prior="scale",
-                   select_unflagged=False)
+                   select_unflagged=False, fuse_previous=False, neighbour_speed_mps=0.0)

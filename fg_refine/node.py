@@ -30,7 +30,7 @@ from .refine import check_neighbours, refine_uav
 from .trust import TrustTracker
 from .types import NeighbourId, Prior, RefinedState
 
-__all__ = ["UavNode", "NodeStep", "MODES"]
+__all__ = ["UavNode", "NodeStep", "MODES", "fuse_with_prediction"]
 
 #: How the prior of an epoch was made: the fix as given, an inflated low-confidence fix, or the
 #: previous refined state standing in for a missing fix.
@@ -58,6 +58,25 @@ class NodeStep:
     mode: str
     selected: tuple[NeighbourId, ...]
     checked: tuple[NeighbourId, ...] = ()
+
+
+def fuse_with_prediction(prev_position, prev_covariance, growth_m2: float, fix_position,
+                         fix_covariance):
+    """Kalman update of a random-walk prediction by a fix (``NodeConfig.fuse_previous``).
+
+    P = prev_covariance + growth_m2 I; K = P (P + R)^-1 with R the fix covariance;
+    mean = prev + K (fix - prev); covariance (I - K) P, symmetrised. Works on (3,) / (3, 3) or
+    on batches (B, 3) / (B, 3, 3).
+    """
+    prev_position = np.asarray(prev_position, dtype=float)
+    pred = np.asarray(prev_covariance, dtype=float) + growth_m2 * np.eye(3)
+    s = pred + np.asarray(fix_covariance, dtype=float)
+    # K = P S^-1, and S, P symmetric: K^T = S^-1 P
+    gain = np.swapaxes(np.linalg.solve(s, pred), -1, -2)
+    innov = np.asarray(fix_position, dtype=float) - prev_position
+    mean = prev_position + np.einsum("...ij,...j->...i", gain, innov)
+    cov = pred - gain @ pred
+    return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
 
 
 def _as_state(name: str, value: Prior | RefinedState | None) -> RefinedState | None:
@@ -115,8 +134,16 @@ class UavNode:
         if not isinstance(fix, Prior):
             raise FgRefineError(f"fix must be a Prior or None, got {fix!r}")
         if fix.low_confidence or float(np.trace(fix.covariance)) > cfg.sigma_max_m2:
-            return Prior(fix.position, cfg.gamma_boot * fix.covariance, True), "low_confidence"
-        return fix, "fix"
+            prior, mode = Prior(fix.position, cfg.gamma_boot * fix.covariance, True), \
+                "low_confidence"
+        else:
+            prior, mode = fix, "fix"
+        if cfg.fuse_previous and self._state is not None:
+            reach = cfg.process_speed_mps * (cfg.default_dt_s if dt_s is None else dt_s)
+            pos, cov = fuse_with_prediction(self._state.position, self._state.covariance,
+                                            reach * reach, prior.position, prior.covariance)
+            prior = Prior(pos, cov, prior.low_confidence)
+        return prior, mode
 
     def step(self, fix: Prior | None, neighbours: Iterable, now: float | None = None) -> NodeStep:
         """Refine this epoch (see the module docstring) and remember the result.
@@ -140,6 +167,13 @@ class UavNode:
         selected = select_neighbours(
             items, budget, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
         )
+        if cfg.neighbour_speed_mps > 0.0 and now is not None:
+            # a report is as old as its stamp: grow its covariance by the motion since
+            speed = cfg.neighbour_speed_mps
+            selected = [nb.with_covariance(nb.covariance + (speed * max(now - nb.stamp, 0.0))
+                                           ** 2 * np.eye(3))
+                        if nb.covariance is not None and nb.stamp is not None else nb
+                        for nb in selected]
         if not selected:
             if cfg.no_neighbour_rule == "fix_or_previous":
                 kept = fix if fix is not None else self._state

@@ -16,6 +16,7 @@ import numpy as np
 from .batch import BatchProblems, solve_batch
 from .config import NodeConfig
 from .errors import FgRefineError
+from .node import fuse_with_prediction
 
 __all__ = ["Candidates", "SwarmStep", "SwarmNodes", "MODE_CODES"]
 
@@ -145,10 +146,26 @@ class SwarmNodes:
             lost = self.covariance + reach * reach * np.eye(3)
             cov = np.where(loss[:, None, None], lost,
                            fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None])
+            if cfg.fuse_previous:
+                pos, cov = self._fuse(fix_available, pos, cov, dt_s)
             return pos, cov, mode
         scale = np.where(loss, cfg.gamma_loss, np.where(low, cfg.gamma_boot, 1.0))
         base = np.where(loss[:, None, None], self.covariance, fix_covariance)
-        return pos, base * scale[:, None, None], mode
+        cov = base * scale[:, None, None]
+        if cfg.fuse_previous:
+            pos, cov = self._fuse(fix_available, pos, cov, dt_s)
+        return pos, cov, mode
+
+    def _fuse(self, fix_available, pos, cov, dt_s):
+        """``fuse_previous``: rows with a fix fuse it with the previous state's prediction."""
+        cfg = self.config
+        rows = np.flatnonzero(fix_available)
+        if rows.size:
+            reach = cfg.process_speed_mps * (cfg.default_dt_s if dt_s is None else dt_s)
+            pos, cov = pos.copy(), cov.copy()
+            pos[rows], cov[rows] = fuse_with_prediction(
+                self.position[rows], self.covariance[rows], reach * reach, pos[rows], cov[rows])
+        return pos, cov
 
     def step(self, fix_available: np.ndarray, fix_position: np.ndarray,
              fix_covariance: np.ndarray, fix_low_confidence: np.ndarray, cand: Candidates,
@@ -188,6 +205,11 @@ class SwarmNodes:
             sel_cov = cand.covariance[rows, take]
             has_cov = sel_valid & np.isfinite(sel_cov[..., 0, 0])
             sel_cov = np.where(has_cov[..., None, None], sel_cov, 0.0)
+            if cfg.neighbour_speed_mps > 0.0 and now is not None:
+                age = np.where(np.isfinite(cand.stamp[rows, take]),
+                               np.maximum(now - cand.stamp[rows, take], 0.0), 0.0)
+                grow = np.where(has_cov, (cfg.neighbour_speed_mps * age) ** 2, 0.0)
+                sel_cov = sel_cov + grow[..., None, None] * np.eye(3)
         else:
             sel_cov = None
 

@@ -96,6 +96,15 @@ class Neighbour:
         if self.stamp is not None:
             object.__setattr__(self, "stamp", v.real(f"{label}.stamp", self.stamp))
 
+    def with_covariance(self, covariance: np.ndarray) -> Neighbour:
+        """A copy reporting another covariance (m^2; validated)."""
+        out = object.__new__(Neighbour)
+        for name in Neighbour.__slots__:
+            object.__setattr__(out, name, getattr(self, name))
+        object.__setattr__(out, "covariance", v.covariance3(
+            f"Neighbour(id={self.id!r}).covariance", covariance))
+        return out
+
     def with_weight(self, weight: float) -> Neighbour:
         """A copy with another weight (the other fields are already validated)."""
         out = object.__new__(Neighbour)

@@ -97,8 +97,14 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
         extra["default_dt_s"] = scenario.world.dt_s
         if rf.loss_speed_mps > 0:
             extra["loss_speed_mps"] = float(rf.loss_speed_mps)
-    if rf.select_unflagged:
-        extra["select_unflagged"] = rf.select_unflagged == "true"
+    for key in ("select_unflagged", "fuse_previous"):
+        if getattr(rf, key):
+            extra[key] = getattr(rf, key) == "true"
+    for key in ("process_speed_mps", "neighbour_speed_mps"):
+        if getattr(rf, key) >= 0:
+            extra[key] = float(getattr(rf, key))
+    if extra.get("fuse_previous", base.fuse_previous):
+        extra["default_dt_s"] = scenario.world.dt_s
     return base.replace(refine=refine, trust=trust, max_neighbours=links.max_neighbours,
                         min_quality=links.min_quality, max_age_s=links.max_age_s, **extra)
 

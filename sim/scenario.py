@@ -227,7 +227,8 @@ class Refine:
     - RefineConfig: ``kernel``, ``neighbour_uncertainty``, ``unreported_variance_m2``;
     - TrustConfig: ``residual_scale``, ``trust_flag_rule`` (flag_rule), ``trust_lambda`` (lam),
       ``trust_eta`` (eta), ``trust_initial`` (initial), ``trust_nis_eta``, ``trust_nis_limit``;
-    - NodeConfig: ``loss_prior``, ``loss_speed_mps`` (m/s per axis), ``select_unflagged``
+    - NodeConfig: ``loss_prior``, ``loss_speed_mps``, ``process_speed_mps``,
+      ``neighbour_speed_mps`` (m/s per axis), ``select_unflagged``, ``fuse_previous``
       ("true" or "false").
 
     Values out of an option's own range are refused by fg_refine when the node is made."""
@@ -245,6 +246,9 @@ class Refine:
     trust_flag_rule: str = ""
     loss_speed_mps: float = -1.0
     select_unflagged: str = ""
+    fuse_previous: str = ""
+    process_speed_mps: float = -1.0
+    neighbour_speed_mps: float = -1.0
     trust_nis_eta: float = -1.0
     trust_nis_limit: float = -1.0
 
@@ -258,7 +262,8 @@ class Refine:
                ">= 0 (or left out for the preset's)")
         for key, high in (("trust_lambda", math.inf), ("trust_eta", 1.0),
                           ("trust_initial", 1.0), ("trust_nis_eta", 1.0),
-                          ("trust_nis_limit", math.inf), ("loss_speed_mps", math.inf)):
+                          ("trust_nis_limit", math.inf), ("loss_speed_mps", math.inf),
+                          ("process_speed_mps", math.inf), ("neighbour_speed_mps", math.inf)):
             value = getattr(self, key)
             ok = isinstance(value, float | int) and not isinstance(value, bool) and (
                 value == -1.0 or 0.0 <= value <= high)
@@ -269,6 +274,7 @@ class Refine:
                              ("residual_scale", RESIDUAL_SCALES),
                              ("trust_flag_rule", FLAG_RULES),
                              ("select_unflagged", ("true", "false")),
+                             ("fuse_previous", ("true", "false")),
                              ("loss_prior", ("scale", "motion"))):
             value = getattr(self, key)
             _check(value == "" or value in options, f"refine.{key}", value,
