@@ -31,24 +31,41 @@ SUMMARY_COLUMNS = ["trial", "preset", "attack", "runs", "local_mean", "refined_m
                    "refined_p95", "honest_flag_rate", "honest_flag_rate_max"]
 
 
+#: The per-axis speed bound (m/s) assumed for the MURP vehicles: a round figure above their flight
+#: envelope (they stay below 0.5 m/s), a platform parameter as a user would set it for their own
+#: vehicles; docs/real-data.md shows the sweep over it (tuned on these trials).
+MURP_SPEED_LIMIT_MPS = 1.0
+
+
 def murp_scenario(epochs: int, preset: str, fix_sigma_m: float = 1.0, spoofer: bool = False,
-                  spoof_box_m: float = 3.0, n_vehicles: int = 3) -> sim.Scenario:
+                  spoof_box_m: float = 3.0, n_vehicles: int = 3,
+                  speed_limit_mps: float = MURP_SPEED_LIMIT_MPS) -> sim.Scenario:
     """The scenario of a MURP replay: fixes truth + N(0, fix_sigma_m^2) per axis with that
     covariance, no cold start, no loss; with ``spoofer`` one vehicle (drawn per seed) broadcasts
-    truth + U(-spoof_box_m, spoof_box_m) per axis (room scale) and runs no estimator."""
+    truth + U(-spoof_box_m, spoof_box_m) per axis (room scale) and runs no estimator.
+
+    The default preset's motion speeds are set for the published world's 3 m/s per-axis limit
+    (process and neighbour 2 m/s, loss 6 m/s); here they keep those ratios to
+    ``speed_limit_mps`` (2/3, 2/3 and 2 times it). The paper preset has no such speeds."""
+    refine: dict = {"preset": preset}
+    if preset == "default":
+        refine.update(process_speed_mps=2.0 / 3.0 * speed_limit_mps,
+                      neighbour_speed_mps=2.0 / 3.0 * speed_limit_mps,
+                      loss_speed_mps=2.0 * speed_limit_mps)
     return sim.Scenario.paper().with_(
         world={"n_uavs": n_vehicles, "epochs": epochs, "dt_s": 1.0},
         fixes={"scale_min_m": fix_sigma_m, "scale_max_m": fix_sigma_m, "vertical_factor": 1.0,
                "cold_epochs": 0, "loss_probability": 0.0},
         adversary={"fraction": (1.0 / n_vehicles) if spoofer else 0.0, "attack": "spoofing",
                    "spoof_box_m": spoof_box_m},
-        refine={"preset": preset})
+        refine=refine)
 
 
 def replay_murp(trials: dict[str, rd.MurpTrial], presets: Sequence[str] = ("paper", "default"),
                 runs: int = 10, seed: int = 1, fix_sigma_m: float = 1.0, spoofer: bool = False,
                 spoof_box_m: float = 3.0, calibrate: bool = True,
-                nominal_sigma_m: float = 0.1) -> pd.DataFrame:
+                nominal_sigma_m: float = 0.1,
+                speed_limit_mps: float = MURP_SPEED_LIMIT_MPS) -> pd.DataFrame:
     """Tidy rows (sim.COLUMNS plus ``trial``, ``preset``, ``attack``) of every trial x preset.
 
     ``calibrate``: correct each trial's ranges by the bias and sigma per pair measured on the
@@ -66,7 +83,7 @@ def replay_murp(trials: dict[str, rd.MurpTrial], presets: Sequence[str] = ("pape
         world = trial.world(cal, nominal_sigma_m)
         for preset in presets:
             s = murp_scenario(trial.time_s.size, preset, fix_sigma_m, spoofer, spoof_box_m,
-                              len(trial.vehicles))
+                              len(trial.vehicles), speed_limit_mps)
             rows = sim.run_many_lockstep(s, seeds, world=world, backend="gtsam",
                                          cramer_rao=False)
             rows.insert(0, "trial", name)

@@ -23,7 +23,7 @@ from .links import (
     rssi_quality,
     select_neighbours,
 )
-from .node import MODES, NodeStep, UavNode
+from .node import MODES, NodeStep, UavNode, fuse_with_prediction
 from .refine import refine_uav
 from .trust import TrustTracker, TrustUpdate
 from .types import Neighbour, NeighbourId, Prior, RefinedState
@@ -48,6 +48,7 @@ __all__ = [
     "TrustUpdate",
     "UavNode",
     "distance_quality",
+    "fuse_with_prediction",
     "link_quality",
     "refine_batch",
     "refine_uav",

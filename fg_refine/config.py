@@ -219,6 +219,9 @@ class NodeConfig(_Validated):
     neighbour_speed_mps : a reported covariance is grown by (neighbour_speed_mps age)^2 I, age
         = now - the message's stamp (s), for the motion of the neighbour since it wrote the
         message (m/s per axis, >= 0; 0: the report as it is, the published rule).
+    trust_reference : where Algorithm 3 measures residuals: ``fix`` (published: the fix as
+        reported, else the previous refined position with this epoch's prior covariance) or
+        ``prior`` (this epoch's prior, after Algorithm 2 and ``fuse_previous``).
     select_unflagged : False (published): selection keeps the best n links and trust checks
         those n. True: trust checks every fresh message of good enough quality, and the budget n
         goes to the best links among the neighbours not flagged (flagged ones fill any slots
@@ -238,9 +241,10 @@ class NodeConfig(_Validated):
     loss_speed_mps: float = 6.0
     default_dt_s: float = 1.0
     select_unflagged: bool = True
-    fuse_previous: bool = False
-    process_speed_mps: float = 1.0
-    neighbour_speed_mps: float = 0.0
+    fuse_previous: bool = True
+    process_speed_mps: float = 2.0
+    neighbour_speed_mps: float = 2.0
+    trust_reference: str = "fix"
 
     def __post_init__(self) -> None:
         if not isinstance(self.refine, RefineConfig):
@@ -265,6 +269,7 @@ class NodeConfig(_Validated):
                     f"NodeConfig.{name} must be a bool, got {getattr(self, name)!r}")
         v.real("NodeConfig.process_speed_mps", self.process_speed_mps, low=0.0, low_open=True)
         v.real("NodeConfig.neighbour_speed_mps", self.neighbour_speed_mps, low=0.0)
+        v.choice("NodeConfig.trust_reference", self.trust_reference, ("fix", "prior"))
 
     @classmethod
     def paper(cls) -> NodeConfig:
@@ -274,4 +279,5 @@ class NodeConfig(_Validated):
         return cls(refine=RefineConfig.paper(), trust=TrustConfig.paper(), gamma_boot=50.0,
                    gamma_loss=200.0, sigma_max_m2=math.inf, max_age_s=1.5, max_neighbours=6,
                    min_quality=0.0, no_neighbour_rule="fix_or_previous", loss_prior="scale",
-                   select_unflagged=False, fuse_previous=False, neighbour_speed_mps=0.0)
+                   select_unflagged=False, fuse_previous=False, neighbour_speed_mps=0.0,
+                   trust_reference="fix")

@@ -184,7 +184,10 @@ class UavNode:
             return NodeStep(state, {}, frozenset(), prior, mode, (), ())
         # The reference and its uncertainty: the fix as reported (not Algorithm 2's inflation,
         # which is a choice to distrust it in the refinement), else the prior of this epoch.
-        if fix is not None:
+        # With trust_reference = "prior", the prior of this epoch (fused, with fuse_previous).
+        if cfg.trust_reference == "prior":
+            reference, reference_cov = prior.position, prior.covariance
+        elif fix is not None:
             reference, reference_cov = fix.position, fix.covariance
         else:
             reference, reference_cov = self._state.position, prior.covariance

@@ -214,13 +214,16 @@ class SwarmNodes:
             sel_cov = None
 
         # Trust (Algorithm 3) against the fix, else the previous refined position.
-        ref = np.where(fix_available[:, None], fix_position, self.position)
+        by_prior = cfg.trust_reference == "prior"
+        ref = prior_pos if by_prior else np.where(fix_available[:, None], fix_position,
+                                                  self.position)
         diff = ref[:, None, :] - sel_pos
         dist = np.sqrt(np.einsum("bkd,bkd->bk", diff, diff))
         tc = cfg.trust
         scale = np.where(sel_valid, sel_sigma, 1.0)
         if tc.residual_scale == "full":
-            ref_cov = np.where(fix_available[:, None, None], fix_covariance, prior_cov)
+            ref_cov = prior_cov if by_prior else np.where(fix_available[:, None, None],
+                                                          fix_covariance, prior_cov)
             var = scale**2 + _los_variance(ref, sel_pos, np.broadcast_to(
                 ref_cov[:, None], sel_pos.shape + (3,)))
             if sel_cov is not None:

@@ -324,8 +324,8 @@ def replay_plaza(data: PlazaData, method: str = "default", range_sigma_m: float 
     cfg = fr.NodeConfig.paper() if preset == "paper" else fr.NodeConfig()
     if kernel:
         cfg = cfg.replace(refine=cfg.refine.replace(kernel=kernel))
-    # the prior is odometry, never a low-confidence fix; no inflation of a missing fix is used
-    cfg = cfg.replace(max_age_s=math.inf)
+    # the prior is odometry propagated from the previous state already: no second fusion with it
+    cfg = cfg.replace(max_age_s=math.inf, fuse_previous=False)
     drp, gt = dead_reckoning(data), data.gt
     # odometry distance travelled up to each DRp row (DR row k ends at DRp row k + 1)
     odo_m = np.r_[0.0, np.cumsum(data.dr[:, 1])][:drp.shape[0]]

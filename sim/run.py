@@ -100,6 +100,8 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
     for key in ("select_unflagged", "fuse_previous"):
         if getattr(rf, key):
             extra[key] = getattr(rf, key) == "true"
+    if rf.trust_reference:
+        extra["trust_reference"] = rf.trust_reference
     for key in ("process_speed_mps", "neighbour_speed_mps"):
         if getattr(rf, key) >= 0:
             extra[key] = float(getattr(rf, key))

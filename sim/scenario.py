@@ -229,7 +229,7 @@ class Refine:
       ``trust_eta`` (eta), ``trust_initial`` (initial), ``trust_nis_eta``, ``trust_nis_limit``;
     - NodeConfig: ``loss_prior``, ``loss_speed_mps``, ``process_speed_mps``,
       ``neighbour_speed_mps`` (m/s per axis), ``select_unflagged``, ``fuse_previous``
-      ("true" or "false").
+      ("true" or "false"), ``trust_reference`` ("fix" or "prior").
 
     Values out of an option's own range are refused by fg_refine when the node is made."""
 
@@ -247,6 +247,7 @@ class Refine:
     loss_speed_mps: float = -1.0
     select_unflagged: str = ""
     fuse_previous: str = ""
+    trust_reference: str = ""
     process_speed_mps: float = -1.0
     neighbour_speed_mps: float = -1.0
     trust_nis_eta: float = -1.0
@@ -275,6 +276,7 @@ class Refine:
                              ("trust_flag_rule", FLAG_RULES),
                              ("select_unflagged", ("true", "false")),
                              ("fuse_previous", ("true", "false")),
+                             ("trust_reference", ("fix", "prior")),
                              ("loss_prior", ("scale", "motion"))):
             value = getattr(self, key)
             _check(value == "" or value in options, f"refine.{key}", value,

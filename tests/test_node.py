@@ -124,7 +124,7 @@ def test_state_persists_between_steps():
 
 
 def test_motion_loss_prior_grows_additively_with_elapsed_time():
-    cfg = fr.NodeConfig(loss_prior="motion", loss_speed_mps=2.0)
+    cfg = fr.NodeConfig(loss_prior="motion", loss_speed_mps=2.0, fuse_previous=False)
     node = fr.UavNode(cfg, initial=fr.Prior([1.0, 2.0, 3.0], COV))
     node.step(fr.Prior([1.0, 2.0, 3.0], COV), [], now=10.0)
     step = node.step(None, [], now=12.5)  # 2.5 s without a fix at 2 m/s per axis
@@ -158,9 +158,53 @@ def test_default_and_paper_presets_differ_only_where_documented():
     d, p = fr.NodeConfig(), fr.NodeConfig.paper()
     assert (d.loss_prior, d.select_unflagged, p.loss_prior, p.select_unflagged) == (
         "motion", True, "scale", False)
+    assert (d.fuse_previous, d.neighbour_speed_mps, p.fuse_previous, p.neighbour_speed_mps) == (
+        True, 2.0, False, 0.0)
+    assert d.trust_reference == p.trust_reference == "fix"
     assert (d.trust.flag_rule, d.trust.residual_scale) == ("nis", "full")
     assert (p.trust.flag_rule, p.trust.residual_scale) == ("score", "range")
     assert d.refine.neighbour_uncertainty == "inflate" and d.refine.unreported_variance_m2 == 100
     assert p.refine.neighbour_uncertainty == "exact" and p.refine.unreported_variance_m2 == 0
     # the core's refine default inflates by reported covariances only: silence means exact
     assert fr.RefineConfig().unreported_variance_m2 == 0.0
+
+
+def test_fuse_previous_is_a_kalman_update_by_hand():
+    # previous state 0 with covariance I; 1 s at 2 m/s per axis: P = I + 4 I = 5 I.
+    # fix at (6, 0, 0) with covariance 5 I: K = 1/2, prior (3, 0, 0), covariance 2.5 I.
+    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0)
+    node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
+    prior, mode = node.bootstrap_prior(fr.Prior([6.0, 0.0, 0.0], 5.0 * np.eye(3)), dt_s=1.0)
+    assert mode == "fix"
+    np.testing.assert_allclose(prior.position, [3.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(prior.covariance, 2.5 * np.eye(3), atol=1e-12)
+    # information form, a second path: (P^-1 + R^-1)^-1 and the weighted mean
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(2, 3, 3))
+    prev_cov, fix_cov = a @ a.T + 0.5 * np.eye(3), b @ b.T + 0.5 * np.eye(3)
+    prev, fix = rng.normal(size=3), rng.normal(size=3)
+    mean, cov = fr.fuse_with_prediction(prev, prev_cov, 0.3, fix, fix_cov)
+    p_inv, r_inv = np.linalg.inv(prev_cov + 0.3 * np.eye(3)), np.linalg.inv(fix_cov)
+    info_cov = np.linalg.inv(p_inv + r_inv)
+    np.testing.assert_allclose(cov, info_cov, atol=1e-10)
+    np.testing.assert_allclose(mean, info_cov @ (p_inv @ prev + r_inv @ fix), atol=1e-10)
+    # a low-confidence fix is inflated first, then fused: the prediction dominates
+    weak, mode = node.bootstrap_prior(fr.Prior([6.0, 0, 0], 5.0 * np.eye(3), True), dt_s=1.0)
+    assert mode == "low_confidence" and weak.low_confidence
+    np.testing.assert_allclose(weak.position, [6.0 * 5.0 / 255.0, 0, 0], atol=1e-12)
+
+
+def test_neighbour_speed_grows_reported_covariance_with_message_age():
+    truth = np.zeros(3)
+    cfg = fr.NodeConfig(neighbour_speed_mps=1.5, refine=fr.RefineConfig(),
+                        trust=fr.TrustConfig(enabled=False))
+    cov = np.diag([1.0, 2.0, 3.0])
+    nb = fr.Neighbour(1, [5.0, 0, 0], 5.0, 0.5, 1.0, covariance=cov, stamp=9.0)
+    prior = fr.Prior(truth, np.eye(3))
+    got = fr.UavNode(cfg).step(prior, [nb], now=10.0).state
+    # 1 s old at 1.5 m/s: + 2.25 m^2 on every axis; the same as reporting that covariance
+    want = fr.refine_uav(prior, [fr.Neighbour(1, [5.0, 0, 0], 5.0, 0.5, 1.0,
+                                              covariance=cov + 2.25 * np.eye(3))])
+    assert not np.allclose(want.covariance, fr.refine_uav(prior, [nb]).covariance)
+    np.testing.assert_allclose(got.covariance, want.covariance, atol=1e-12)
+    np.testing.assert_allclose(got.position, want.position, atol=1e-12)
