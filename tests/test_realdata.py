@@ -204,8 +204,14 @@ def test_murp_replay_targets_and_cli(tmp_path):
     # the synthetic 1 m fix: E|e| of a 3D N(0, I) is 2 sqrt(2 / pi) = 1.596 m
     assert summary.local_mean.between(1.5, 1.7).all()
     d = summary[summary.preset == "default"]
-    assert (d.refined_mean < 0.85 * d.local_mean).all()
-    assert (d.honest_flag_rate <= 0.01).all()
+    assert (d.refined_mean < 0.75 * d.local_mean).all()   # the target
+    assert (d.honest_flag_rate_max <= 0.01).all()
+    # with one spoofer the honest vehicles stay within 1.1x of the attack-free replay
+    trials = rd.load_murp(MURP, ["16", "17"])
+    clean = rp.murp_summary(rp.replay_murp(trials, ["default"], runs=3, seed=1))
+    spoof = rp.murp_summary(rp.replay_murp(trials, ["default"], runs=3, seed=1, spoofer=True))
+    assert (spoof.refined_mean.to_numpy() < 1.1 * clean.refined_mean.to_numpy()).all()
+    assert (spoof.honest_flag_rate_max <= 0.01).all()
 
 
 @needs_plaza
