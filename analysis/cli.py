@@ -20,11 +20,23 @@ import sim
 from fg_refine import FgRefineError
 
 from . import experiments as ex
-from . import figures as fg
 from .executors import DEFAULT_CHUNK_RUNS, EXECUTORS, Runner
 from .io import OutputError, prepare_out_dir, save_figure, write_csv
 from .progress import ProgressBar
 from .reproduce import paper_comparison, spread_table
+
+
+class _Figures:
+    """``analysis.figures``, imported on first use: process-pool workers spawned by this CLI
+    import this module again, and matplotlib would add a third of a second to each start."""
+
+    def __getattr__(self, name: str):
+        from . import figures
+
+        return getattr(figures, name)
+
+
+fg = _Figures()
 
 __all__ = ["main", "build_parser"]
 

@@ -16,9 +16,10 @@ import logging
 import multiprocessing
 import os
 import pickle
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -253,7 +254,13 @@ class Runner:
     def _run_process(self, tasks, pending, finish) -> None:
         """``jobs`` processes share the chunks: this one and jobs - 1 spawned workers. The
         calling process computes too, so the work starts at once while the workers are still
-        starting (spawning and importing numpy, pandas and gtsam takes most of a second)."""
+        starting (spawning and importing numpy and pandas takes about half a second).
+
+        Each worker is fed by a thread of this process that hands it one chunk at a time and
+        takes the next from the shared queue as soon as the result is back, so no chunk waits in
+        a worker's queue while this process runs out of work (the tail stays balanced to within
+        one chunk). The threads only wait on the pool; the GIL is theirs for microseconds.
+        """
         queue = deque(pending)
         workers = self.jobs - 1
         if workers and self._pool is None:
@@ -264,20 +271,40 @@ class Runner:
                 os.environ.setdefault(name, "1")
             self._pool = ProcessPoolExecutor(max_workers=workers,
                                              mp_context=multiprocessing.get_context("spawn"))
-        in_flight: dict = {}
-        while queue or in_flight:
-            while workers and queue and len(in_flight) < 2 * workers:
-                k = queue.popleft()
-                in_flight[self._pool.submit(compute, tasks[k])] = k
-            for fut in [f for f in in_flight if f.done()]:
-                finish(in_flight.pop(fut), fut.result())
-            if queue:
-                k = queue.popleft()
-                finish(k, compute(tasks[k]))
-            elif in_flight:
-                finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    finish(in_flight.pop(fut), fut.result())
+        lock = threading.Lock()
+        errors: list[BaseException] = []
+
+        def take() -> int | None:
+            with lock:
+                return queue.popleft() if queue and not errors else None
+
+        def feed() -> None:
+            try:
+                while (k := take()) is not None:
+                    result = self._pool.submit(compute, tasks[k]).result()
+                    with lock:
+                        finish(k, result)
+            except BaseException as exc:  # re-raised in the calling thread below
+                with lock:
+                    errors.append(exc)
+
+        feeders = [threading.Thread(target=feed, daemon=True) for _ in range(workers)]
+        for t in feeders:
+            t.start()
+        try:
+            while (k := take()) is not None:
+                result = compute(tasks[k])
+                with lock:
+                    finish(k, result)
+        except BaseException:
+            with lock:
+                queue.clear()  # the feeders stop after their current chunk
+            raise
+        finally:
+            for t in feeders:
+                t.join()
+        if errors:
+            raise errors[0]
 
 
 def run_tasks(tasks: Sequence[Task], executor: str = "serial", jobs: int = 1,

@@ -51,11 +51,18 @@ def bench_reproduce(repeats: int) -> None:
     print("  published code on these machines: about 60 s (paper-scenario.md); target 1/20 = 3 s")
 
 
+#: Seconds of idle time before each timed sweep of ``parallel``.
+SETTLE_S = 2.0
+
+
 def bench_parallel(runs: int, repeats: int, backend: str) -> None:
     cold = {"serial": [], "process": [], "dask": []}
     warm = {"process": [], "dask": []}
     for _ in range(repeats):
         for executor in cold:
+            # let the previous pool's or cluster's processes exit before timing the next one
+            # (a Dask LocalCluster's workers linger briefly after close and steal CPU)
+            time.sleep(SETTLE_S)
             start = time.perf_counter()
             with Runner(executor, 1 if executor == "serial" else 2) as runner:
                 opts = an.RunOptions(backend=backend, runner=runner)
