@@ -51,38 +51,47 @@ def bench_reproduce(repeats: int) -> None:
     print("  published code on these machines: about 60 s (paper-scenario.md); target 1/20 = 3 s")
 
 
-#: Seconds of idle time before each timed sweep of ``parallel``.
-SETTLE_S = 2.0
+_PARALLEL_CHILD = """
+import json, sys, time
+import analysis as an
+from analysis.executors import Runner
+if __name__ == "__main__":
+    executor, runs, backend = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    start = time.perf_counter()
+    with Runner(executor, 1 if executor == "serial" else 2) as runner:
+        opts = an.RunOptions(backend=backend, runner=runner)
+        an.ensemble(runs=runs, seed=2, options=opts)
+        cold = time.perf_counter() - start
+        start = time.perf_counter()
+        an.ensemble(runs=runs, seed=3, options=opts)   # the same pool: workers running
+        warm = time.perf_counter() - start
+    print(json.dumps({"cold": cold, "warm": warm}))
+"""
 
 
 def bench_parallel(runs: int, repeats: int, backend: str) -> None:
+    """Each measurement in a fresh process (after its imports), so that no pool, cluster or
+    Dask thread of one measurement runs during another. The first sweep of a process includes
+    starting the pool or cluster (and, for every executor, first-use costs); the second runs on
+    the same, running workers. Speed-ups are against serial in the same state."""
     cold = {"serial": [], "process": [], "dask": []}
-    warm = {"process": [], "dask": []}
+    warm = {"serial": [], "process": [], "dask": []}
     for _ in range(repeats):
         for executor in cold:
-            # let the previous pool's or cluster's processes exit before timing the next one
-            # (a Dask LocalCluster's workers linger briefly after close and steal CPU)
-            time.sleep(SETTLE_S)
-            start = time.perf_counter()
-            with Runner(executor, 1 if executor == "serial" else 2) as runner:
-                opts = an.RunOptions(backend=backend, runner=runner)
-                an.ensemble(runs=runs, seed=2, options=opts)
-                cold[executor].append(time.perf_counter() - start)
-                if executor in warm:  # the same pool again: workers already started
-                    start = time.perf_counter()
-                    an.ensemble(runs=runs, seed=3, options=opts)
-                    warm[executor].append(time.perf_counter() - start)
-    base = statistics.median(cold["serial"])
+            out = subprocess.run([sys.executable, "-c", _PARALLEL_CHILD, executor, str(runs),
+                                  backend], capture_output=True, text=True, check=True)
+            rec = json.loads(out.stdout.strip().splitlines()[-1])
+            cold[executor].append(rec["cold"])
+            warm[executor].append(rec["warm"])
     print(f"{runs}-run ensemble sweep, {backend} backend "
-          f"(chunks of {an.executors.DEFAULT_CHUNK_RUNS} runs):")
-    for executor, xs in cold.items():
-        speedup = base / statistics.median(xs)
-        label = executor if executor == "serial" else f"{executor}, 2 workers, start-up included"
-        print(f"  {label:38s}: {_fmt(xs)}  speed-up {speedup:.2f}x")
-    for executor, xs in warm.items():
-        speedup = base / statistics.median(xs)
-        label = f"{executor}, 2 workers already running"
-        print(f"  {label:38s}: {_fmt(xs)}  speed-up {speedup:.2f}x")
+          f"(chunks of {an.executors.DEFAULT_CHUNK_RUNS} runs; each repeat a fresh process):")
+    for state, table in (("first sweep, start-up included", cold),
+                         ("second sweep, workers running", warm)):
+        base = statistics.median(table["serial"])
+        print(f"  {state}:")
+        for executor, xs in table.items():
+            label = executor if executor == "serial" else f"{executor}, 2 workers"
+            print(f"    {label:18s}: {_fmt(xs)}  speed-up {base / statistics.median(xs):.2f}x")
 
 
 _CHILD = """
