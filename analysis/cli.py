@@ -162,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="murp: synthetic fix noise per axis, metres (default 1.0)")
     p.add_argument("--spoofer", action="store_true",
                    help="murp: also replay with one vehicle spoofing (drawn per seed)")
+    p.add_argument("--column", default="r", metavar="NAME",
+                   help="murp: the range column, r (the aggregate centre-to-centre range, "
+                   "default) or a single antenna pair such as 1_1")
     p.add_argument("--no-calibration", action="store_true",
                    help="murp: use ranges as measured (default: bias and sigma per pair from "
                    "the other trials)")
@@ -326,7 +329,8 @@ def cmd_replay(args, out: Path) -> list[Path]:
                              f"{', '.join(sim.PRESETS)}")
         if not args.fix_sigma > 0:
             raise UsageError("fg-refine replay: --fix-sigma must be positive")
-        trials = rd.load_murp(args.data, args.trials.split(",") if args.trials else None)
+        trials = rd.load_murp(args.data, args.trials.split(",") if args.trials else None,
+                              column=args.column)
         rows = rp.replay_murp(trials, presets, args.runs, args.seed, args.fix_sigma,
                               calibrate=not args.no_calibration)
         if args.spoofer:

@@ -251,6 +251,10 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None,
         config = RefineConfig()
     elif not isinstance(config, RefineConfig):
         raise FgRefineError(f"config must be a RefineConfig or None, got {config!r}")
+    if config.neighbour_uncertainty == "variables":
+        raise FgRefineError("neighbour_uncertainty='variables' is solved by GTSAM only: use "
+                            "refine_uav (the gtsam backend), or 'inflate', its first-order "
+                            "equivalent, with the batched solver")
     pb = problems
     b = pb.prior_position.shape[0]
     eye = np.eye(3)
@@ -365,7 +369,8 @@ def refine_batch(priors: Sequence[Prior], neighbour_lists: Sequence[Sequence[Nei
     """``refine_uav`` for many UAVs at once, through the batched solver."""
     lists = [check_neighbours(nbs, f"neighbour_lists[{i}]")
              for i, nbs in enumerate(neighbour_lists)]
-    inflate = config is not None and config.neighbour_uncertainty == "inflate"
+    config = RefineConfig() if config is None else config
+    inflate = config.neighbour_uncertainty == "inflate"
     extra = config.unreported_variance_m2 if inflate else 0.0
     problems = pack(priors, [inflate_neighbours(p.position, [nb for nb in nbs if nb.weight > 0],
                                                 extra)

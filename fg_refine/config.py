@@ -32,7 +32,10 @@ MAX_HALVINGS = 10
 COST_RTOL = 1e-12
 
 #: How a neighbour's own uncertainty enters its range factor (RefineConfig.neighbour_uncertainty).
-NEIGHBOUR_UNCERTAINTY = ("exact", "inflate")
+#: ``variables`` makes each neighbour a variable with a prior at its reported covariance,
+#: solved jointly by GTSAM's GaussNewtonOptimizer with the own position's marginal from
+#: gtsam.Marginals (GTSAM path only; ``inflate`` is its first-order equivalent).
+NEIGHBOUR_UNCERTAINTY = ("exact", "inflate", "variables")
 
 #: How Algorithm 3 normalises a range residual (TrustConfig.residual_scale). ``range``
 #: (published): eps = |r| / sigma_d. ``full``: eps = |r| / sqrt(sigma_d^2 + u^T (Sigma_j +
@@ -88,8 +91,13 @@ class RefineConfig(_Validated):
         exact. ``inflate``: its reported covariance Sigma_j, projected on the line of sight u
         (from the neighbour to the prior mean), is added to the range variance:
         sigma'^2 = sigma_d^2 + u^T Sigma_j u.
-    unreported_variance_m2 : for ``inflate``, the variance added for a neighbour that reports no
-        covariance (0: it stays exact, which favours exactly the neighbours that say least).
+        ``variables``: each neighbour is a variable y_j with a prior N(p^_j, Sigma_j) in the
+        graph; x and every y_j are solved jointly (GTSAM's GaussNewtonOptimizer) and the refined
+        covariance is x's marginal (gtsam.Marginals). Needs the ``marginal`` rule and no
+        damping; the batched solver refuses it.
+    unreported_variance_m2 : for ``inflate`` and ``variables``, the variance given to a neighbour
+        that reports no covariance (0: it stays exact, which favours exactly the neighbours that
+        say least; ``variables`` then holds it with a 1e-4 m prior).
     """
 
     max_iterations: int = 20
@@ -118,6 +126,11 @@ class RefineConfig(_Validated):
         v.choice("RefineConfig.neighbour_uncertainty", self.neighbour_uncertainty,
                  NEIGHBOUR_UNCERTAINTY)
         v.real("RefineConfig.unreported_variance_m2", self.unreported_variance_m2, low=0.0)
+        if self.neighbour_uncertainty == "variables" and (
+                self.covariance_rule != "marginal" or self.damping != 0.0):
+            raise FgRefineError("RefineConfig.neighbour_uncertainty='variables' needs "
+                                "covariance_rule='marginal' and damping=0 (GTSAM's optimizer "
+                                f"and Marginals), got {self.covariance_rule!r}, {self.damping!r}")
         for name in ("keep_best", "line_search"):
             if not isinstance(getattr(self, name), bool):
                 raise FgRefineError(

@@ -34,7 +34,7 @@ import numpy as np
 from .config import COST_RTOL, MAX_HALVINGS, RefineConfig
 from .types import Neighbour, Prior, RefinedState
 
-__all__ = ["X", "build_graph", "solve"]
+__all__ = ["X", "build_graph", "solve", "solve_joint"]
 
 #: Key of the UAV's own position; neighbour k (0-based) is key k + 1.
 X = 0
@@ -240,3 +240,45 @@ def solve(prior: Prior, neighbours: Sequence[Neighbour], config: RefineConfig) -
         cov = _inverse(h_final.tolist(), 0.0)
     final.flags.writeable = False
     return RefinedState(final, cov, iterations, converged, tuple(nb.id for nb in neighbours), cost)
+
+
+#: Prior sigma (m) that holds a neighbour reporting no covariance (with no unreported variance)
+#: in the joint graph: effectively exact, yet well conditioned.
+HELD_SIGMA_M = 1e-4
+
+
+def solve_joint(prior: Prior, neighbours: Sequence[Neighbour],
+                config: RefineConfig) -> RefinedState:
+    """``neighbour_uncertainty = "variables"``: the graph of :func:`build_graph` plus a prior
+    PriorFactorPoint3(y_j; p^_j, Sigma_j) on every neighbour, all variables solved by GTSAM's
+    GaussNewtonOptimizer from the reported values, x's covariance from gtsam.Marginals.
+
+    Sigma_j: the reported covariance, else ``unreported_variance_m2`` I, else HELD_SIGMA_M^2 I.
+    Stops after ``max_iterations`` or when the graph's error changes by less than 1e-12
+    relative (GTSAM's criterion, not the step length of :func:`solve`).
+    """
+    graph, values = build_graph(prior, neighbours, config)
+    for k, nb in enumerate(neighbours, start=1):
+        if nb.covariance is not None:
+            noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(nb.covariance))
+        else:
+            var = config.unreported_variance_m2 or HELD_SIGMA_M**2
+            noise = gtsam.noiseModel.Isotropic.Variance(3, var)
+        graph.add(gtsam.PriorFactorPoint3(k, nb.position, noise))
+    params = gtsam.GaussNewtonParams()
+    params.setMaxIterations(config.max_iterations)
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(0.0)
+    optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
+    result = optimizer.optimize()
+    iterations = int(optimizer.iterations())
+    position = np.asarray(result.atPoint3(X), dtype=float)
+    if not np.all(np.isfinite(position)):
+        result, position, iterations = values, prior.position.copy(), 0
+    cov = np.asarray(gtsam.Marginals(graph, result).marginalCovariance(X), dtype=float)
+    cov = 0.5 * (cov + cov.T)
+    position.flags.writeable = False
+    cov.flags.writeable = False
+    converged = iterations < config.max_iterations
+    return RefinedState(position, cov, iterations, converged, tuple(nb.id for nb in neighbours),
+                        float(graph.error(result)))

@@ -100,6 +100,10 @@ def refine_uav(
         return RefinedState(prior.position, prior.covariance, 0, True, (), 0.0)
     if config.neighbour_uncertainty == "inflate":
         active = inflate_neighbours(prior.position, active, config.unreported_variance_m2)
+    if config.neighbour_uncertainty == "variables":
+        from .graph import solve_joint
+
+        return solve_joint(prior, active, config)
     from .graph import solve  # GTSAM is loaded on first use: batch-only workers start faster
 
     return solve(prior, active, config)

@@ -249,7 +249,7 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
     links = [_Links(scenario) for _ in seeds]
     config = node_config(scenario)
     # only these options read the covariances that neighbours broadcast
-    uses_nb_cov = (config.refine.neighbour_uncertainty == "inflate"
+    uses_nb_cov = (config.refine.neighbour_uncertainty != "exact"
                    or config.trust.residual_scale == "full")
 
     pos = np.stack([d.truth0 for d in draws])            # (R, N, 3)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import nbformat
@@ -11,7 +12,9 @@ from nbclient import NotebookClient
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# ../shared/data beside the repository (as in CI), or FG_REFINE_DATA
+DATA = Path(os.environ.get("FG_REFINE_DATA",
+                           Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 
 
 @pytest.mark.parametrize("name", ["01_quickstart.ipynb", "02_reproduce_paper.ipynb",

@@ -4,6 +4,7 @@ the recorded world in the run loop, and the replays of ../shared/data (skipped w
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,9 @@ from analysis import replay as rp
 from analysis.cli import main
 from sim import realdata as rd
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# ../shared/data beside the repository (as in CI), or FG_REFINE_DATA
+DATA = Path(os.environ.get("FG_REFINE_DATA",
+                           Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 MURP = DATA / "murp" / "parsed"
 PLAZA = DATA / "plaza" / "Plaza1_.mat"
 needs_murp = pytest.mark.skipif(not MURP.is_dir(), reason=f"MURP data not found at {MURP}")
@@ -212,6 +215,20 @@ def test_murp_replay_targets_and_cli(tmp_path):
     spoof = rp.murp_summary(rp.replay_murp(trials, ["default"], runs=3, seed=1, spoofer=True))
     assert (spoof.refined_mean.to_numpy() < 1.1 * clean.refined_mean.to_numpy()).all()
     assert (spoof.honest_flag_rate_max <= 0.01).all()
+
+
+@needs_murp
+def test_murp_single_antenna_pair_option(tmp_path):
+    out = tmp_path / "one"
+    assert main(["replay", "murp", "--data", str(MURP), "--trials", "16,17", "--runs", "1",
+                 "--presets", "default", "--column", "1_1", "--out", str(out), "--quiet"]) == 0
+    rows = pd.read_csv(out / "replay_murp.csv")
+    assert set(rows.preset) == {"default"} and rows.refined_err.notna().all()
+    trial = rd.load_murp(MURP, ["16"], column="1_1")["16"]
+    agg = rd.load_murp(MURP, ["16"])["16"]
+    assert trial.column == "1_1"
+    # a single antenna pair is a different, noisier range than the aggregate
+    assert np.nanstd(trial.errors()) > 1.5 * np.nanstd(agg.errors())
 
 
 @needs_plaza

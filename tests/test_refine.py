@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 import pytest
@@ -289,3 +291,60 @@ def test_unreported_covariance_gets_the_configured_variance():
     np.testing.assert_allclose(got.position, same.position, atol=1e-12)
     exact = fr.refine_uav(prior, [silent], cfg.replace(unreported_variance_m2=0.0))
     np.testing.assert_allclose(exact.position, [1.6, 0, 0], atol=1e-9)
+
+
+def _consistent_problems(n, seed, cov_scale=0.3):
+    """Problems whose neighbour positions really carry their reported covariance."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        truth = rng.uniform(0, 50, 3)
+        pc = 4.0 * np.eye(3)
+        prior = fr.Prior(truth + rng.multivariate_normal(np.zeros(3), pc), pc)
+        nbs = []
+        for j in range(int(rng.integers(1, 6))):
+            p = truth + rng.normal(0, 15, 3)
+            a = rng.normal(size=(3, 3))
+            c = cov_scale * (a @ a.T) + 0.1 * cov_scale * np.eye(3)
+            nbs.append(fr.Neighbour(j, p + rng.multivariate_normal(np.zeros(3), c),
+                                    float(np.linalg.norm(p - truth) + rng.normal(0, 0.5)), 0.5,
+                                    covariance=c))
+        out.append((truth, prior, nbs))
+    return out
+
+
+def test_neighbours_as_variables_agree_with_inflation_and_are_consistent():
+    """Two ways to count neighbour uncertainty: inflating the range variance (first order) and
+    neighbours as variables with priors in the graph (GTSAM's optimizer and Marginals)."""
+    stats = {}
+    for mode in ("exact", "inflate", "variables"):
+        sq, nees = [], []
+        for truth, prior, nbs in _consistent_problems(400, 11):
+            r = fr.refine_uav(prior, nbs, fr.RefineConfig(neighbour_uncertainty=mode))
+            e = r.position - truth
+            sq.append(e @ e)
+            nees.append(e @ np.linalg.solve(r.covariance, e))
+        stats[mode] = (math.sqrt(np.mean(sq)), np.mean(nees))
+    # 400 x 3 dof: the 99 % band of a consistent ANEES is about [2.73, 3.29]
+    assert 2.7 < stats["inflate"][1] < 3.35 and 2.7 < stats["variables"][1] < 3.35
+    assert stats["exact"][1] > 6.0                     # exact neighbours: overconfident
+    assert abs(stats["inflate"][0] - stats["variables"][0]) < 0.05
+    assert stats["variables"][0] < stats["exact"][0]
+    # with small neighbour covariances the two agree closely (the linearisation is good)
+    for _, prior, nbs in _consistent_problems(50, 12, cov_scale=1e-3):
+        a = fr.refine_uav(prior, nbs, fr.RefineConfig(neighbour_uncertainty="inflate"))
+        b = fr.refine_uav(prior, nbs, fr.RefineConfig(neighbour_uncertainty="variables"))
+        # (inflation takes the line of sight from the prior mean, the joint graph at the
+        # solution: millimetres apart here)
+        np.testing.assert_allclose(a.position, b.position, atol=1e-2)
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=5e-2, atol=1e-3)
+
+
+def test_neighbours_as_variables_need_gtsam_and_the_marginal_rule():
+    from fg_refine.batch import refine_batch
+
+    with pytest.raises(fr.FgRefineError, match="covariance_rule='marginal' and damping=0"):
+        fr.RefineConfig(neighbour_uncertainty="variables", damping=1e-3)
+    _, prior, nbs = _consistent_problems(1, 3)[0]
+    with pytest.raises(fr.FgRefineError, match="solved by GTSAM only"):
+        refine_batch([prior], [nbs], fr.RefineConfig(neighbour_uncertainty="variables"))
