@@ -26,7 +26,7 @@ from .links import (
 from .node import MODES, NodeStep, UavNode, fuse_with_prediction
 from .refine import refine_uav
 from .trust import TrustTracker, TrustUpdate
-from .types import Neighbour, NeighbourId, Prior, RefinedState
+from .types import Neighbour, NeighbourId, Prior, RefinedState, Velocity
 
 __version__ = "0.1.0"
 
@@ -47,6 +47,7 @@ __all__ = [
     "TrustTracker",
     "TrustUpdate",
     "UavNode",
+    "Velocity",
     "distance_quality",
     "fuse_with_prediction",
     "link_quality",

@@ -28,7 +28,7 @@ from .errors import FgRefineError
 from .links import select_neighbours
 from .refine import check_neighbours, refine_uav
 from .trust import TrustTracker
-from .types import NeighbourId, Prior, RefinedState
+from .types import NeighbourId, Prior, RefinedState, Velocity
 
 __all__ = ["UavNode", "NodeStep", "MODES", "fuse_with_prediction"]
 
@@ -113,13 +113,31 @@ class UavNode:
         """The last refined state (or the initial one before the first step)."""
         return self._state
 
-    def bootstrap_prior(self, fix: Prior | None, dt_s: float | None = None) -> tuple[Prior, str]:
+    def predict(self, dt_s: float | None, speed_mps: float,
+                velocity: Velocity | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The previous state carried to now: without a velocity, a random walk,
+        (p^, Sigma^ + (speed_mps dt)^2 I); with one, (p^ + v dt, Sigma^ + dt^2 Sigma_v)."""
+        cfg = self.config
+        dt = cfg.default_dt_s if dt_s is None else dt_s
+        prev = self._state
+        if velocity is not None:
+            return prev.position + velocity.velocity * dt, \
+                prev.covariance + dt * dt * velocity.covariance
+        reach = speed_mps * dt
+        return prev.position, prev.covariance + reach * reach * np.eye(3)
+
+    def bootstrap_prior(self, fix: Prior | None, dt_s: float | None = None,
+                        velocity: Velocity | None = None) -> tuple[Prior, str]:
         """Algorithm 2, lines 1-5: the prior for this epoch and the mode that produced it.
 
-        ``dt_s``: seconds since the previous state (for ``loss_prior = "motion"``; None takes
-        ``default_dt_s``).
+        ``dt_s``: seconds since the previous state (for ``loss_prior = "motion"`` and
+        ``fuse_previous``; None takes ``default_dt_s``). ``velocity``: the UAV's own measured
+        velocity, which replaces the random walk of those two predictions (see :meth:`predict`);
+        the published rules (``scale`` loss, no fusion) do not use it.
         """
         cfg = self.config
+        if velocity is not None and not isinstance(velocity, Velocity):
+            raise FgRefineError(f"velocity must be a Velocity or None, got {velocity!r}")
         if fix is None:
             if self._state is None:
                 raise FgRefineError(
@@ -128,8 +146,7 @@ class UavNode:
                 )
             prev = self._state
             if cfg.loss_prior == "motion":
-                reach = cfg.loss_speed_mps * (cfg.default_dt_s if dt_s is None else dt_s)
-                return Prior(prev.position, prev.covariance + reach * reach * np.eye(3)), "loss"
+                return Prior(*self.predict(dt_s, cfg.loss_speed_mps, velocity)), "loss"
             return Prior(prev.position, cfg.gamma_loss * prev.covariance), "loss"
         if not isinstance(fix, Prior):
             raise FgRefineError(f"fix must be a Prior or None, got {fix!r}")
@@ -139,13 +156,14 @@ class UavNode:
         else:
             prior, mode = fix, "fix"
         if cfg.fuse_previous and self._state is not None:
-            reach = cfg.process_speed_mps * (cfg.default_dt_s if dt_s is None else dt_s)
-            pos, cov = fuse_with_prediction(self._state.position, self._state.covariance,
-                                            reach * reach, prior.position, prior.covariance)
+            pred_pos, pred_cov = self.predict(dt_s, cfg.process_speed_mps, velocity)
+            pos, cov = fuse_with_prediction(pred_pos, pred_cov, 0.0, prior.position,
+                                            prior.covariance)
             prior = Prior(pos, cov, prior.low_confidence)
         return prior, mode
 
-    def step(self, fix: Prior | None, neighbours: Iterable, now: float | None = None) -> NodeStep:
+    def step(self, fix: Prior | None, neighbours: Iterable, now: float | None = None,
+             velocity: Velocity | None = None) -> NodeStep:
         """Refine this epoch (see the module docstring) and remember the result.
 
         Parameters
@@ -154,6 +172,8 @@ class UavNode:
         neighbours : the messages heard, each a Neighbour whose ``weight`` is its link quality.
         now : the current time in seconds, against which message stamps are aged; None skips
             the age check.
+        velocity : the UAV's own measured velocity since the previous step, or None (see
+            :meth:`bootstrap_prior`).
         """
         cfg = self.config
         items = check_neighbours(neighbours)
@@ -162,7 +182,7 @@ class UavNode:
         dt = now - self._last_now if (now is not None and self._last_now is not None) else None
         if now is not None:
             self._last_now = now
-        prior, mode = self.bootstrap_prior(fix, dt)
+        prior, mode = self.bootstrap_prior(fix, dt, velocity)
         budget = max(len(items), 1) if cfg.select_unflagged else cfg.max_neighbours
         selected = select_neighbours(
             items, budget, cfg.min_quality, now=now, max_age_s=cfg.max_age_s

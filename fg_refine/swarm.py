@@ -131,9 +131,19 @@ class SwarmNodes:
         self.nis = _PairStore(1.0)
         self._last_now: float | None = None
 
+    def _predict(self, dt_s, speed_mps, velocity, velocity_cov):
+        """UavNode.predict for all rows: a random walk, or v dt with dt^2 Sigma_v."""
+        dt = self.config.default_dt_s if dt_s is None else dt_s
+        if velocity is not None:
+            return self.position + velocity * dt, self.covariance + dt * dt * velocity_cov
+        reach = speed_mps * dt
+        return self.position, self.covariance + reach * reach * np.eye(3)
+
     def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
-                  dt_s: float | None = None):
-        """Algorithm 2 for all rows: prior mean (B, 3), covariance (B, 3, 3), mode codes (B,)."""
+                  dt_s: float | None = None, velocity=None, velocity_cov=None):
+        """Algorithm 2 for all rows: prior mean (B, 3), covariance (B, 3, 3), mode codes (B,).
+        ``velocity`` (B, 3) m/s and ``velocity_cov`` (B, 3, 3): each row's measured velocity
+        (see UavNode.bootstrap_prior), or None."""
         cfg = self.config
         trace = np.trace(fix_covariance, axis1=1, axis2=2)
         low = fix_available & (fix_low_confidence | (trace > cfg.sigma_max_m2))
@@ -142,34 +152,35 @@ class SwarmNodes:
                                                            MODE_CODES["fix"]))
         pos = np.where(loss[:, None], self.position, fix_position)
         if cfg.loss_prior == "motion":
-            reach = cfg.loss_speed_mps * (cfg.default_dt_s if dt_s is None else dt_s)
-            lost = self.covariance + reach * reach * np.eye(3)
+            lost_pos, lost = self._predict(dt_s, cfg.loss_speed_mps, velocity, velocity_cov)
+            pos = np.where(loss[:, None], lost_pos, fix_position)
             cov = np.where(loss[:, None, None], lost,
                            fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None])
             if cfg.fuse_previous:
-                pos, cov = self._fuse(fix_available, pos, cov, dt_s)
+                pos, cov = self._fuse(fix_available, pos, cov, dt_s, velocity, velocity_cov)
             return pos, cov, mode
         scale = np.where(loss, cfg.gamma_loss, np.where(low, cfg.gamma_boot, 1.0))
         base = np.where(loss[:, None, None], self.covariance, fix_covariance)
         cov = base * scale[:, None, None]
         if cfg.fuse_previous:
-            pos, cov = self._fuse(fix_available, pos, cov, dt_s)
+            pos, cov = self._fuse(fix_available, pos, cov, dt_s, velocity, velocity_cov)
         return pos, cov, mode
 
-    def _fuse(self, fix_available, pos, cov, dt_s):
+    def _fuse(self, fix_available, pos, cov, dt_s, velocity=None, velocity_cov=None):
         """``fuse_previous``: rows with a fix fuse it with the previous state's prediction."""
-        cfg = self.config
         rows = np.flatnonzero(fix_available)
         if rows.size:
-            reach = cfg.process_speed_mps * (cfg.default_dt_s if dt_s is None else dt_s)
+            pred_pos, pred_cov = self._predict(dt_s, self.config.process_speed_mps, velocity,
+                                               velocity_cov)
             pos, cov = pos.copy(), cov.copy()
-            pos[rows], cov[rows] = fuse_with_prediction(
-                self.position[rows], self.covariance[rows], reach * reach, pos[rows], cov[rows])
+            pos[rows], cov[rows] = fuse_with_prediction(pred_pos[rows], pred_cov[rows], 0.0,
+                                                        pos[rows], cov[rows])
         return pos, cov
 
     def step(self, fix_available: np.ndarray, fix_position: np.ndarray,
              fix_covariance: np.ndarray, fix_low_confidence: np.ndarray, cand: Candidates,
-             now: float | None = None) -> SwarmStep:
+             now: float | None = None, velocity: np.ndarray | None = None,
+             velocity_cov: np.ndarray | None = None) -> SwarmStep:
         """One epoch for every row; see ``UavNode.step``. Rows without a fix ignore their
         ``fix_*`` entries."""
         cfg = self.config
@@ -180,7 +191,7 @@ class SwarmNodes:
             self._last_now = now
         prior_pos, prior_cov, mode = self.bootstrap(fix_available, fix_position, fix_covariance,
                                                     np.asarray(fix_low_confidence, dtype=bool),
-                                                    dt)
+                                                    dt, velocity, velocity_cov)
 
         # Selection: fresh, good enough, the best n by quality (ties by id).
         valid = cand.ids >= 0

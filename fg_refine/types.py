@@ -117,6 +117,23 @@ class Neighbour:
 
 
 @dataclass(frozen=True, slots=True)
+class Velocity:
+    """The UAV's own measured velocity over the last epoch (an INS or optical-flow output).
+
+    velocity : (3,) m/s, the mean velocity since the previous step.
+    covariance : (3, 3) (m/s)^2, its uncertainty; symmetric positive definite.
+    """
+
+    velocity: np.ndarray
+    covariance: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "velocity", v.position3("Velocity.velocity", self.velocity))
+        object.__setattr__(self, "covariance",
+                           v.covariance3("Velocity.covariance", self.covariance))
+
+
+@dataclass(frozen=True, slots=True)
 class RefinedState:
     """The refined state (p^_i(t), Sigma^_i(t)) of one UAV at one epoch.
 

@@ -290,7 +290,12 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
     out["honest"][:] = honest[:, None, :]
     out["cohort"][:] = cohort[:, None, :]
 
+    sensed = fx.velocity_sigma_mps > 0
+    if sensed:
+        vel_noise = np.stack([d.velocity_noise for d in draws])      # (R, T, N, 3)
+        vel_cov = np.broadcast_to(fx.velocity_sigma_mps**2 * np.eye(3), (b, 3, 3))
     for t in range(epochs):
+        prev_pos = pos.copy() if world is not None else None
         if world is None:
             vel += accel[:, t]
             np.clip(vel, -scenario.motion.speed_clip_mps, scenario.motion.speed_clip_mps,
@@ -299,6 +304,9 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
             reflect(pos, vel, w.box_m)
         else:
             pos = np.repeat(world.truth[t][None], r_count, axis=0)
+        if sensed:  # the velocity of this epoch's motion, as the sensor reads it
+            true_vel = vel if world is None else (pos - prev_pos) / dt
+            measured_vel = (true_vel + fx.velocity_sigma_mps * vel_noise[:, t]).reshape(b, 3)
         cold_window = t < fx.cold_epochs
         s_eff = scale * (fx.cold_factor if cold_window else 1.0)
         fix_pos = pos + fix_noise[:, t] * np.stack([s_eff, s_eff, fx.vertical_factor * s_eff], -1)
@@ -403,7 +411,9 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
                 c_cov[recv, slot] = np.where(no_cov[:, None, None], np.nan, rep_cov)
             # malicious rows have no candidates: they are "lonely" and cost nothing
             step = swarm.step(flat_avail, flat_fix_pos, flat_fix_cov, low,
-                              Candidates(ids, c_pos, c_rng, c_sig, c_q, c_stamp, c_cov), now=now)
+                              Candidates(ids, c_pos, c_rng, c_sig, c_q, c_stamp, c_cov), now=now,
+                              velocity=measured_vel if sensed else None,
+                              velocity_cov=vel_cov if sensed else None)
             ref_pos, ref_cov, mode = step.position, step.covariance, step.mode
             n_used = step.n_used
             flagged_ids = np.where(step.checked_flagged, step.checked, -1)
@@ -425,7 +435,8 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
                                     stamp=stamp) for m in range(lo, hi)]
                 fix = fr.Prior(flat_fix_pos[k], flat_fix_cov[k], low_confidence=bool(low[k])) \
                     if flat_avail[k] else None
-                st = nodes[k].step(fix, nbs, now=now)
+                st = nodes[k].step(fix, nbs, now=now, velocity=fr.Velocity(
+                    measured_vel[k], vel_cov[k]) if sensed else None)
                 ref_pos[k] = st.state.position
                 ref_cov[k] = st.state.covariance
                 mode[k] = MODE_CODES[st.mode]

@@ -102,6 +102,10 @@ class Fixes:
     gamma_boot). From cold_epochs on, each fix is missing with ``loss_probability``. A cohort of
     ``cohort_size`` UAVs (chosen per run) has no fix at all before ``cohort_epochs``. The state
     before epoch 0 is truth + N(0, s^2) per axis with covariance diag(s^2, s^2, (1.5 s)^2).
+
+    ``velocity_sigma_mps`` > 0 adds an onboard velocity sensor (not in the published setup):
+    every epoch each UAV measures its true velocity + N(0, velocity_sigma_mps^2) per axis and
+    reports that covariance; 0 (published) means no sensor.
     """
 
     scale_min_m: float = 0.8
@@ -113,6 +117,7 @@ class Fixes:
     loss_probability: float = 0.05
     cohort_size: int = 0
     cohort_epochs: int = 10
+    velocity_sigma_mps: float = 0.0
 
     def __post_init__(self) -> None:
         _num("fixes.scale_min_m", self.scale_min_m, low=0.0, low_open=True)
@@ -125,6 +130,7 @@ class Fixes:
         _num("fixes.loss_probability", self.loss_probability, low=0.0, high=1.0)
         _num("fixes.cohort_size", self.cohort_size, low=0, integer=True)
         _num("fixes.cohort_epochs", self.cohort_epochs, low=0, integer=True)
+        _num("fixes.velocity_sigma_mps", self.velocity_sigma_mps, low=0.0)
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ __all__ = ["STREAMS", "streams", "reflect", "range_sigma", "RunDraws", "links_wi
 
 #: Names of the independent random streams of one run, in spawn order.
 STREAMS = ("motion", "scales", "fix_noise", "loss", "ranging", "adversary_choice",
-           "adversary_noise", "initial", "cohort", "links")
+           "adversary_noise", "initial", "cohort", "links", "velocity")
 
 #: Up to this many UAVs, neighbour discovery uses the all-pairs distance matrix; above it a
 #: k-d tree (scipy.spatial.cKDTree), whose cost grows with N log N instead of N^2.
@@ -53,7 +53,8 @@ class RunDraws:
 
     truth0 (N, 3), velocity0 (N, 3), accel (T, N, 3) motion noise; scale (N,); malicious (N,)
     and cohort (N,) masks; initial (N, 3) the noisy state before epoch 0; fix_noise (T, N, 3)
-    standard normals; loss_u (T, N) uniforms. ``rng`` keeps the streams for per-epoch link and
+    standard normals; loss_u (T, N) uniforms; velocity_noise (T, N, 3) standard normals of the
+    velocity sensor (None without one). ``rng`` keeps the streams for per-epoch link and
     attack draws.
     """
 
@@ -76,6 +77,9 @@ class RunDraws:
         self.initial = self.truth0 + rng["initial"].normal(0.0, 1.0, (n, 3)) * self.scale[:, None]
         self.fix_noise = rng["fix_noise"].normal(0.0, 1.0, (t, n, 3))
         self.loss_u = rng["loss"].random((t, n))
+        #: (T, N, 3) standard normals of the velocity sensor, or None without one
+        self.velocity_noise = rng["velocity"].normal(0.0, 1.0, (t, n, 3)) \
+            if fx.velocity_sigma_mps > 0 else None
 
 
 def links_within(position: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -208,3 +208,65 @@ def test_neighbour_speed_grows_reported_covariance_with_message_age():
     assert not np.allclose(want.covariance, fr.refine_uav(prior, [nb]).covariance)
     np.testing.assert_allclose(got.covariance, want.covariance, atol=1e-12)
     np.testing.assert_allclose(got.position, want.position, atol=1e-12)
+
+
+def test_velocity_replaces_the_random_walk_by_hand():
+    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0, loss_prior="motion")
+    node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
+    vel = fr.Velocity([1.0, -2.0, 0.5], 0.04 * np.eye(3))
+    # a lost fix, 2 s: (0 + 2 v, I + 4 * 0.04 I)
+    prior, mode = node.bootstrap_prior(None, dt_s=2.0, velocity=vel)
+    assert mode == "loss"
+    np.testing.assert_allclose(prior.position, [2.0, -4.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(prior.covariance, 1.16 * np.eye(3), atol=1e-12)
+    # with a fix: the prediction (v dt, 1.16 I) fused with the fix (R = 1.16 I): the midpoint
+    prior, _ = node.bootstrap_prior(fr.Prior([4.0, -4.0, 1.0], 1.16 * np.eye(3)), dt_s=2.0,
+                                    velocity=vel)
+    np.testing.assert_allclose(prior.position, [3.0, -4.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(prior.covariance, 0.58 * np.eye(3), atol=1e-12)
+    # the published rules ignore it
+    paper = fr.UavNode(fr.NodeConfig.paper(), initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
+    prior, _ = paper.bootstrap_prior(None, dt_s=2.0, velocity=vel)
+    np.testing.assert_array_equal(prior.position, [0.0, 0.0, 0.0])
+    with pytest.raises(fr.FgRefineError, match="velocity must be a Velocity"):
+        node.bootstrap_prior(None, velocity=[1.0, 0.0, 0.0])
+    with pytest.raises(fr.FgRefineError, match="Velocity.covariance"):
+        fr.Velocity([1.0, 0.0, 0.0], -np.eye(3))
+
+
+def test_swarm_nodes_match_uav_nodes_with_a_velocity_sensor():
+    from fg_refine.swarm import Candidates, SwarmNodes
+
+    rng = np.random.default_rng(8)
+    b, c = 25, 5
+    cfg = fr.NodeConfig()
+    truth = rng.uniform(0, 40, (b, 3))
+    cov0 = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
+    init = truth + rng.normal(0, 2, (b, 3))
+    swarm = SwarmNodes(cfg, init, cov0, id_space=100)
+    nodes = [fr.UavNode(cfg, initial=fr.Prior(init[k], cov0[k])) for k in range(b)]
+    for t in range(8):
+        v = rng.normal(0, 1, (b, 3))
+        truth = truth + v
+        vcov = np.repeat(0.01 * np.eye(3)[None], b, axis=0)
+        vm = v + rng.normal(0, 0.1, (b, 3))
+        avail = rng.random(b) > 0.3
+        fpos = truth + rng.normal(0, 2, (b, 3))
+        ids = np.tile(np.arange(c), (b, 1))
+        pos = truth[:, None, :] + rng.normal(0, 8, (b, c, 3))
+        rng_m = np.linalg.norm(pos - truth[:, None, :], axis=2) + rng.normal(0, 0.5, (b, c))
+        sig = np.full((b, c), 0.5)
+        q = rng.uniform(0.2, 1, (b, c))
+        stamp = np.full((b, c), t - 1.0)
+        ccov = np.repeat(np.repeat(np.eye(3)[None, None], c, 1), b, 0)
+        out = swarm.step(avail, fpos, cov0, np.zeros(b, bool),
+                         Candidates(ids, pos, rng_m, sig, q, stamp, ccov), now=float(t),
+                         velocity=vm, velocity_cov=vcov)
+        for k in range(b):
+            nbs = [fr.Neighbour(int(ids[k, m]), pos[k, m], rng_m[k, m], sig[k, m], q[k, m],
+                                covariance=ccov[k, m], stamp=stamp[k, m]) for m in range(c)]
+            fix = fr.Prior(fpos[k], cov0[k]) if avail[k] else None
+            ref = nodes[k].step(fix, nbs, now=float(t), velocity=fr.Velocity(vm[k], vcov[k]))
+            np.testing.assert_allclose(out.position[k], ref.state.position, atol=1e-6)
+            np.testing.assert_allclose(out.covariance[k], ref.state.covariance, rtol=1e-5,
+                                       atol=1e-9)

@@ -178,3 +178,18 @@ def test_skipping_the_bounds_changes_nothing_else(paper_run):
     bound_cols = ["crlb_trace_m2", "crlb_nbunc_trace_m2"]
     assert quick[bound_cols].isna().all().all()
     pd.testing.assert_frame_equal(quick.drop(columns=bound_cols), rows.drop(columns=bound_cols))
+
+
+def test_velocity_sensor_is_its_own_stream_and_both_backends_use_it():
+    base = sim.Scenario.paper().with_(fixes={"cold_epochs": 0}, refine={"preset": "default"})
+    sensed = base.with_(fixes={"velocity_sigma_mps": 0.1})
+    a = sim.run(base, 5, backend="batch")
+    b = sim.run(sensed, 5, backend="batch")
+    same = ["truth_x", "truth_y", "truth_z", "local_x", "local_err", "fix_available", "honest"]
+    pd.testing.assert_frame_equal(a[same], b[same])          # no other draw moved
+    assert not np.allclose(a.refined_err, b.refined_err)
+    assert b.refined_err.mean() < a.refined_err.mean()       # the sensor helps
+    g = sim.run(sensed, 5, backend="gtsam")
+    np.testing.assert_allclose(g.refined_err, b.refined_err, atol=1e-6)
+    with pytest.raises(sim.ScenarioError, match="velocity_sigma_mps"):
+        sim.Fixes(velocity_sigma_mps=-1.0)
