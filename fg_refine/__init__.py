@@ -23,6 +23,7 @@ from .links import (
     rssi_quality,
     select_neighbours,
 )
+from .multilat import multilaterate
 from .node import MODES, NodeStep, UavNode, fuse_with_prediction
 from .refine import refine_uav
 from .trust import TrustTracker, TrustUpdate
@@ -51,6 +52,7 @@ __all__ = [
     "distance_quality",
     "fuse_with_prediction",
     "link_quality",
+    "multilaterate",
     "refine_batch",
     "refine_uav",
     "rssi_quality",

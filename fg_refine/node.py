@@ -5,6 +5,8 @@ refined state and the trust memory.
 One epoch, ``UavNode.step(fix, neighbours, now)``:
 
 1. Prior (Algorithm 2). Loss (no fix): p~ = p^(t-1), Sigma~ = gamma_loss Sigma^(t-1).
+   No fix and no state at all: closed-form multilateration (fg_refine.multilat) from four or
+   more well-spread neighbours, its covariance times gamma_boot.
    Low confidence (``fix.low_confidence`` or tr(Sigma~) > Sigma_max): Sigma~ <- gamma_boot Sigma~.
    Otherwise the fix as it is.
 2. Selection: drop messages older than Delta_max, links below the minimum quality, keep the top n
@@ -26,15 +28,17 @@ from . import _validation as v
 from .config import NodeConfig
 from .errors import FgRefineError
 from .links import select_neighbours
+from .multilat import multilaterate
 from .refine import check_neighbours, refine_uav
 from .trust import TrustTracker
 from .types import NeighbourId, Prior, RefinedState, Velocity
 
 __all__ = ["UavNode", "NodeStep", "MODES", "fuse_with_prediction"]
 
-#: How the prior of an epoch was made: the fix as given, an inflated low-confidence fix, or the
-#: previous refined state standing in for a missing fix.
-MODES = ("fix", "low_confidence", "loss")
+#: How the prior of an epoch was made: the fix as given, an inflated low-confidence fix, the
+#: previous refined state standing in for a missing fix, or (no fix and no state at all) a
+#: closed-form multilateration from four or more well-spread neighbours.
+MODES = ("fix", "low_confidence", "loss", "multilateration")
 
 
 @dataclass(frozen=True)
@@ -182,7 +186,22 @@ class UavNode:
         dt = now - self._last_now if (now is not None and self._last_now is not None) else None
         if now is not None:
             self._last_now = now
-        prior, mode = self.bootstrap_prior(fix, dt, velocity)
+        if fix is None and self._state is None:
+            # No fix and no history: bootstrap from the neighbours' ranges alone, if they
+            # surround the UAV well enough; the estimate rests on the same ranges the graph
+            # uses next, so it enters as a prior inflated by gamma_boot (mostly a start point).
+            fresh = select_neighbours(items, max(len(items), 1), cfg.min_quality, now=now,
+                                      max_age_s=cfg.max_age_s)
+            found = multilaterate(fresh)
+            if found is None:
+                raise FgRefineError(
+                    "fix is None, the node has no previous state, and fewer than four "
+                    "well-spread neighbours can place it; pass a fix, or give the node an "
+                    "initial state (UavNode(config, initial=Prior(...)))")
+            self._state = RefinedState(found[0], cfg.gamma_boot * found[1])
+            prior, mode = Prior(found[0], cfg.gamma_boot * found[1], True), "multilateration"
+        else:
+            prior, mode = self.bootstrap_prior(fix, dt, velocity)
         budget = max(len(items), 1) if cfg.select_unflagged else cfg.max_neighbours
         selected = select_neighbours(
             items, budget, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
