@@ -251,6 +251,9 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None,
         config = RefineConfig()
     elif not isinstance(config, RefineConfig):
         raise FgRefineError(f"config must be a RefineConfig or None, got {config!r}")
+    if config.kernel == "gnc":
+        raise FgRefineError("kernel='gnc' is solved by GTSAM only: use refine_uav (the gtsam "
+                            "backend), or an M-estimator kernel with the batched solver")
     if config.neighbour_uncertainty == "variables":
         raise FgRefineError("neighbour_uncertainty='variables' is solved by GTSAM only: use "
                             "refine_uav (the gtsam backend), or 'inflate', its first-order "

@@ -18,7 +18,8 @@ __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCA
            "FLAG_RULES", "RefineConfig", "TrustConfig", "NodeConfig"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
-KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851}
+KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851,
+                                    "gnc": 3.0}
 
 #: ``damped``: Sigma^ = (H + eps I)^-1 with H the normal matrix of the last linearisation
 #: (Algorithm 1 line 13, the published rule). ``marginal``: Sigma^ = H(p^)^-1, the marginal
@@ -78,7 +79,11 @@ class RefineConfig(_Validated):
     damping : eps >= 0, added to the normal matrix in every step, (H + eps I) Delta = -g,
         and (for the ``damped`` rule) to the covariance.
     prior_jitter_m2 : added to the prior covariance diagonal before inversion, (Sigma~ + j I)^-1.
-    kernel : robust kernel on the range factors: ``none``, ``huber``, ``cauchy`` or ``tukey``.
+    kernel : robust kernel on the range factors: ``none``, ``huber``, ``cauchy`` or ``tukey``;
+        or ``gnc``: graduated non-convexity with a truncated-quadratic loss (GTSAM's
+        GncGaussNewtonOptimizer, the prior a known inlier; a range is an inlier while its
+        whitened residual is below ``kernel_param`` sigmas). ``gnc`` runs on the GTSAM path only
+        (the batched solver refuses it) and needs the ``marginal`` rule and no damping.
     kernel_param : the kernel's threshold in sigmas; None takes the kernel's default (KERNELS).
     covariance_rule : ``damped`` or ``marginal`` (see COVARIANCE_RULES).
     coincident_tol_m : a neighbour closer than this to the iterate is skipped in that step (its
@@ -126,11 +131,12 @@ class RefineConfig(_Validated):
         v.choice("RefineConfig.neighbour_uncertainty", self.neighbour_uncertainty,
                  NEIGHBOUR_UNCERTAINTY)
         v.real("RefineConfig.unreported_variance_m2", self.unreported_variance_m2, low=0.0)
-        if self.neighbour_uncertainty == "variables" and (
+        if (self.neighbour_uncertainty == "variables" or self.kernel == "gnc") and (
                 self.covariance_rule != "marginal" or self.damping != 0.0):
-            raise FgRefineError("RefineConfig.neighbour_uncertainty='variables' needs "
-                                "covariance_rule='marginal' and damping=0 (GTSAM's optimizer "
-                                f"and Marginals), got {self.covariance_rule!r}, {self.damping!r}")
+            raise FgRefineError("RefineConfig.neighbour_uncertainty='variables' and "
+                                "kernel='gnc' need covariance_rule='marginal' and damping=0 "
+                                "(GTSAM's optimizers and Marginals), got "
+                                f"{self.covariance_rule!r}, {self.damping!r}")
         for name in ("keep_best", "line_search"):
             if not isinstance(getattr(self, name), bool):
                 raise FgRefineError(

@@ -48,9 +48,10 @@ _MESTIMATORS = {
 
 
 def _range_noise(sigma_m: float, config: RefineConfig) -> gtsam.noiseModel.Base:
-    """sigma_ij = sigma_d / sqrt(omega) as a 1-D model, robust where a kernel is configured."""
+    """sigma_ij = sigma_d / sqrt(omega) as a 1-D model, robust where an M-estimator kernel is
+    configured (GNC works on the plain Gaussian factors)."""
     base = gtsam.noiseModel.Isotropic.Sigma(1, sigma_m)
-    if config.kernel == "none":
+    if config.kernel in ("none", "gnc"):
         return base
     estimator = _MESTIMATORS[config.kernel].Create(config.kernel_threshold)
     return gtsam.noiseModel.Robust.Create(estimator, base)
@@ -249,36 +250,62 @@ HELD_SIGMA_M = 1e-4
 
 def solve_joint(prior: Prior, neighbours: Sequence[Neighbour],
                 config: RefineConfig) -> RefinedState:
-    """``neighbour_uncertainty = "variables"``: the graph of :func:`build_graph` plus a prior
-    PriorFactorPoint3(y_j; p^_j, Sigma_j) on every neighbour, all variables solved by GTSAM's
-    GaussNewtonOptimizer from the reported values, x's covariance from gtsam.Marginals.
+    """All variables solved by a GTSAM optimizer: ``neighbour_uncertainty = "variables"`` and/or
+    ``kernel = "gnc"``.
 
-    Sigma_j: the reported covariance, else ``unreported_variance_m2`` I, else HELD_SIGMA_M^2 I.
-    Stops after ``max_iterations`` or when the graph's error changes by less than 1e-12
-    relative (GTSAM's criterion, not the step length of :func:`solve`).
+    The graph of :func:`build_graph` plus a prior PriorFactorPoint3(y_j; p^_j, Sigma_j) on every
+    neighbour: with ``variables`` Sigma_j is the reported covariance (else
+    ``unreported_variance_m2`` I, else HELD_SIGMA_M^2 I); otherwise every neighbour is held at
+    HELD_SIGMA_M, i.e. fixed as in :func:`solve` (an inflated range sigma already carries its
+    uncertainty). ``gnc``: GncGaussNewtonOptimizer (truncated quadratic; the own prior and the
+    neighbour priors are known inliers; a range is an inlier while its factor error is below
+    0.5 c^2, c = ``kernel_param`` sigmas); otherwise GaussNewtonOptimizer. The covariance is x's
+    marginal (gtsam.Marginals) on the graph of the inlier ranges. Stops after
+    ``max_iterations`` or when the error changes by less than 1e-12 relative.
     """
     graph, values = build_graph(prior, neighbours, config)
+    variables = config.neighbour_uncertainty == "variables"
     for k, nb in enumerate(neighbours, start=1):
-        if nb.covariance is not None:
+        if variables and nb.covariance is not None:
             noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(nb.covariance))
         else:
-            var = config.unreported_variance_m2 or HELD_SIGMA_M**2
+            var = (config.unreported_variance_m2 if variables else 0.0) or HELD_SIGMA_M**2
             noise = gtsam.noiseModel.Isotropic.Variance(3, var)
         graph.add(gtsam.PriorFactorPoint3(k, nb.position, noise))
-    params = gtsam.GaussNewtonParams()
-    params.setMaxIterations(config.max_iterations)
-    params.setRelativeErrorTol(1e-12)
-    params.setAbsoluteErrorTol(0.0)
-    optimizer = gtsam.GaussNewtonOptimizer(graph, values, params)
-    result = optimizer.optimize()
-    iterations = int(optimizer.iterations())
+    n = len(neighbours)
+    base = gtsam.GaussNewtonParams()
+    base.setMaxIterations(config.max_iterations)
+    base.setRelativeErrorTol(1e-12)
+    base.setAbsoluteErrorTol(0.0)
+    inlier = [True] * n
+    if config.kernel == "gnc" and n:
+        params = gtsam.GncGaussNewtonParams(base)
+        # factor 0 is the own prior, 1..n the ranges, n+1..2n the neighbour priors
+        params.setKnownInliers([0, *range(n + 1, 2 * n + 1)])
+        optimizer = gtsam.GncGaussNewtonOptimizer(graph, values, params)
+        threshold = 0.5 * config.kernel_threshold**2
+        optimizer.setInlierCostThresholds(threshold)
+        result = optimizer.optimize()
+        weights = np.asarray(optimizer.getWeights())
+        inlier = [bool(weights[k] > 0.5) for k in range(1, n + 1)]
+        iterations = config.max_iterations  # GNC does not report its inner iterations
+        kept = gtsam.NonlinearFactorGraph()
+        for idx in range(graph.size()):
+            if not 1 <= idx <= n or inlier[idx - 1]:
+                kept.add(graph.at(idx))
+        graph = kept
+        params_ok = True
+    else:
+        optimizer = gtsam.GaussNewtonOptimizer(graph, values, base)
+        result = optimizer.optimize()
+        iterations = int(optimizer.iterations())
+        params_ok = iterations < config.max_iterations
     position = np.asarray(result.atPoint3(X), dtype=float)
     if not np.all(np.isfinite(position)):
-        result, position, iterations = values, prior.position.copy(), 0
+        result, position, iterations, params_ok = values, prior.position.copy(), 0, False
     cov = np.asarray(gtsam.Marginals(graph, result).marginalCovariance(X), dtype=float)
     cov = 0.5 * (cov + cov.T)
     position.flags.writeable = False
     cov.flags.writeable = False
-    converged = iterations < config.max_iterations
-    return RefinedState(position, cov, iterations, converged, tuple(nb.id for nb in neighbours),
-                        float(graph.error(result)))
+    used = tuple(nb.id for nb, ok in zip(neighbours, inlier, strict=True) if ok)
+    return RefinedState(position, cov, iterations, params_ok, used, float(graph.error(result)))

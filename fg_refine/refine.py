@@ -100,7 +100,7 @@ def refine_uav(
         return RefinedState(prior.position, prior.covariance, 0, True, (), 0.0)
     if config.neighbour_uncertainty == "inflate":
         active = inflate_neighbours(prior.position, active, config.unreported_variance_m2)
-    if config.neighbour_uncertainty == "variables":
+    if config.neighbour_uncertainty == "variables" or config.kernel == "gnc":
         from .graph import solve_joint
 
         return solve_joint(prior, active, config)

@@ -348,3 +348,39 @@ def test_neighbours_as_variables_need_gtsam_and_the_marginal_rule():
     _, prior, nbs = _consistent_problems(1, 3)[0]
     with pytest.raises(fr.FgRefineError, match="solved by GTSAM only"):
         refine_batch([prior], [nbs], fr.RefineConfig(neighbour_uncertainty="variables"))
+
+
+def test_gnc_drops_the_outlier_and_then_equals_the_plain_solve_without_it():
+    truth = np.array([7.0, 5.0, 3.0])
+    corners = np.array([[0.0, 0, 0], [20, 0, 0], [0, 20, 0], [0, 0, 20], [20, 20, 20]])
+    rng = np.random.default_rng(0)
+    nbs = [fr.Neighbour(k, p, float(np.linalg.norm(p - truth)) + rng.normal(0, 0.3), 0.3)
+           for k, p in enumerate(corners)]
+    clean_prior = fr.Prior(truth + rng.normal(0, 2, 3), 4.0 * np.eye(3))
+    gnc = fr.RefineConfig(kernel="gnc")
+    # all inliers: the same answer as plain least squares
+    a, b = fr.refine_uav(clean_prior, nbs, gnc), fr.refine_uav(clean_prior, nbs)
+    assert a.used == b.used == (0, 1, 2, 3, 4)
+    np.testing.assert_allclose(a.position, b.position, atol=1e-5)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-4)
+    # neighbour 2's range reads 8 m long (27 sigmas): GNC drops it, Huber only dampens it
+    bad = list(nbs)
+    bad[2] = fr.Neighbour(2, corners[2], float(np.linalg.norm(corners[2] - truth)) + 8.0, 0.3)
+    got = fr.refine_uav(clean_prior, bad, gnc)
+    assert got.used == (0, 1, 3, 4)
+    without = fr.refine_uav(clean_prior, [nb for nb in bad if nb.id != 2])
+    np.testing.assert_allclose(got.position, without.position, atol=1e-5)
+    np.testing.assert_allclose(got.covariance, without.covariance, rtol=1e-4)
+    huber = fr.refine_uav(clean_prior, bad, fr.RefineConfig(kernel="huber"))
+    assert np.linalg.norm(huber.position - truth) > 2 * np.linalg.norm(got.position - truth)
+
+
+def test_gnc_needs_gtsam_and_the_marginal_rule():
+    from fg_refine.batch import refine_batch
+
+    with pytest.raises(fr.FgRefineError, match="kernel='gnc' need"):
+        fr.RefineConfig(kernel="gnc", covariance_rule="damped")
+    prior = fr.Prior([0.0, 0.0, 0.0], np.eye(3))
+    with pytest.raises(fr.FgRefineError, match="kernel='gnc' is solved by GTSAM only"):
+        refine_batch([prior], [[fr.Neighbour(1, [5.0, 0, 0], 5.0, 0.5)]],
+                     fr.RefineConfig(kernel="gnc"))
