@@ -306,7 +306,8 @@ def cmd_compare(args, out: Path) -> list[Path]:
     if not variants:
         raise UsageError("fg-refine compare: give at least one preset or variant")
     with _runner(args) as runner:
-        table = compare(variants, args.runs, args.seed, args.attack, _options(args, out, runner))
+        table = compare(variants, args.runs, args.seed, args.attack, _options(args, out, runner),
+                        _progress(args, "compare"))
     table.insert(1, "meaning", [COMPARE_METRICS[k] for k in table["metric"]])
     if not args.quiet:
         print(table.drop(columns="meaning").to_string(index=False,

@@ -11,7 +11,15 @@ import pandas as pd
 import sim
 
 from . import metrics as m
-from .experiments import RunOptions, cold_start, malicious_sweep, run_many, run_seeds
+from .experiments import (
+    Progress,
+    RunOptions,
+    _cold_start_plan,
+    _execute,
+    _Plan,
+    _sweep_plan,
+    run_seeds,
+)
 
 __all__ = ["compare", "COMPARE_METRICS"]
 
@@ -40,9 +48,17 @@ COMPARE_METRICS = {
 }
 
 
-def _variant_measures(scenario: sim.Scenario, runs: int, seed: int, attack: str,
-                      options: RunOptions | None) -> dict[str, float]:
-    rows = run_many(scenario, run_seeds(seed, runs), options=options)
+def _variant_plans(scenario: sim.Scenario, runs: int, seed: int, attack: str) -> list[_Plan]:
+    """The work behind one column: the ensemble's tidy rows, the cold-start cohort and the
+    sweep at 0 / 40 / 50 % of ``attack``."""
+    attacked = scenario.with_(adversary={"attack": attack})
+    rows = _Plan("rows", [("rows", scenario)], run_seeds(seed, runs), "rows",
+                 lambda parts: parts["rows"])
+    return [rows, _cold_start_plan(scenario, runs, seed),
+            _sweep_plan(attacked, runs, seed, [0.0, 0.4, 0.5])]
+
+
+def _variant_measures(rows: pd.DataFrame, cohort, sweep_result) -> dict[str, float]:
     per = m.honest_epoch_means(rows).groupby("epoch")[["local_err", "refined_err"]].mean()
     cold, post = per.loc[:9], per.loc[10:]
     anees = m.anees_by_epoch(rows)
@@ -50,9 +66,8 @@ def _variant_measures(scenario: sim.Scenario, runs: int, seed: int, attack: str,
     eff = m.efficiency_by_epoch(rows)
     eff_post = eff[eff["epoch"] >= 10]
     det = m.detection_by_epoch(rows)
-    coh = cold_start(scenario, runs, seed, options=options).summary.set_index("metric")
-    attacked = scenario.with_(adversary={"attack": attack})
-    sweep = malicious_sweep(attacked, runs, seed, [0.0, 0.4, 0.5], options=options).table
+    coh = cohort.summary.set_index("metric")
+    sweep = sweep_result.table
     trust = sweep[sweep["arm"] == "trust"].set_index("fraction")["mean"]
     return {
         "ensemble_cold_local_m": cold["local_err"].mean(),
@@ -80,15 +95,20 @@ def _variant_measures(scenario: sim.Scenario, runs: int, seed: int, attack: str,
 
 
 def compare(variants: Mapping[str, sim.Scenario], runs: int = 100, seed: int = 0,
-            attack: str = "spoofing", options: RunOptions | None = None) -> pd.DataFrame:
+            attack: str = "spoofing", options: RunOptions | None = None,
+            progress: Progress = None) -> pd.DataFrame:
     """One column per variant (same seeds for all), one row per measure of COMPARE_METRICS."""
     if not variants:
         raise sim.ScenarioError("compare needs at least one variant")
     if attack not in sim.ATTACKS:
         raise sim.ScenarioError(f"attack must be one of {', '.join(sim.ATTACKS)}, got {attack!r}")
     table = pd.DataFrame({"metric": list(COMPARE_METRICS)})
-    for name, scenario in variants.items():
-        values = _variant_measures(scenario, runs, seed, attack, options)
-        table[name] = [float(values[k]) if np.isfinite(values[k]) else np.nan
-                       for k in COMPARE_METRICS]
+    # every variant's chunks in one go, so a pool stays busy across all of them
+    plans = [plan for scenario in variants.values()
+             for plan in _variant_plans(scenario, runs, seed, attack)]
+    results = _execute(plans, options, progress)
+    for k, name in enumerate(variants):
+        values = _variant_measures(*results[3 * k:3 * k + 3])
+        table[name] = [float(values[key]) if np.isfinite(values[key]) else np.nan
+                       for key in COMPARE_METRICS]
     return table
