@@ -149,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "(robot and beacons)")
     p.add_argument("dataset", choices=("murp", "plaza"), help="which recording format")
     p.add_argument("--data", type=Path, required=True, metavar="PATH",
-                   help="murp: the folder holding one folder per trial; plaza: Plaza1_.mat")
+                   help="murp: the folder holding one folder per trial; plaza: Plaza1_.mat, or "
+                   "the folder holding it and Plaza1_DR.txt / Plaza1_TD.txt")
     p.add_argument("--trials", default=None,
                    help="murp: comma-separated trial folders (default: all in --data)")
     p.add_argument("--presets", default=None,

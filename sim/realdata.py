@@ -255,9 +255,35 @@ def _plaza_array(path, mat, key: str, width: int) -> np.ndarray:
     return arr
 
 
+def _plaza_txt(path: Path, width: int) -> np.ndarray:
+    """A whitespace-separated table of ``width`` numbers per row (Plaza1_DR.txt, _TD.txt)."""
+    rows = []
+    with open(path, encoding="ascii", errors="replace") as fh:
+        for k, line in enumerate(fh, start=1):
+            if not line.strip():
+                continue
+            try:
+                values = [float(x) for x in line.split()]
+            except ValueError:
+                raise RealDataError(f"{path}: row {k}: not a number") from None
+            if len(values) != width:
+                raise RealDataError(f"{path}: row {k}: {len(values)} columns, expected {width}")
+            if not all(np.isfinite(values)):
+                raise RealDataError(f"{path}: row {k}: not a finite number")
+            rows.append(values)
+    if not rows:
+        raise RealDataError(f"{path}: no rows")
+    return np.array(rows)
+
+
 def load_plaza(path) -> PlazaData:
-    """Read ``Plaza1_.mat`` (MATLAB v5: GT, DR, TD, TL)."""
+    """Read Plaza 1: ``Plaza1_.mat`` (MATLAB v5: GT, DR, DRp, TD, TL), or a folder holding it,
+    in which case ``Plaza1_DR.txt`` and ``Plaza1_TD.txt``, when present, supply DR and TD (the
+    .mat still supplies the truth, the beacons and the dead-reckoned path)."""
     path = Path(path)
+    folder = path if path.is_dir() else None
+    if folder is not None:
+        path = folder / "Plaza1_.mat"
     if not path.is_file():
         raise RealDataError(f"{path}: no such file (expected Plaza1_.mat)")
     from scipy.io import loadmat
@@ -271,6 +297,11 @@ def load_plaza(path) -> PlazaData:
     drp = _plaza_array(path, mat, "DRp", 4)
     td = _plaza_array(path, mat, "TD", 4)
     tl = _plaza_array(path, mat, "TL", 3)
+    if folder is not None:
+        if (folder / "Plaza1_DR.txt").is_file():
+            dr = _plaza_txt(folder / "Plaza1_DR.txt", 3)
+        if (folder / "Plaza1_TD.txt").is_file():
+            td = _plaza_txt(folder / "Plaza1_TD.txt", 4)
     for key, arr in (("GT", gt), ("DR", dr), ("DRp", drp)):
         _bad_row(f"{path} [{key}]", "time", np.r_[False, np.diff(arr[:, 0]) <= 0],
                  "does not increase")

@@ -156,6 +156,20 @@ def test_plaza_loader_sorts_ranges_and_refuses_bad_files(tmp_path):
         rd.replay_plaza(data, "best")
 
 
+def test_plaza_folder_reads_the_txt_tables_and_names_bad_rows(tmp_path):
+    _plaza_mat(tmp_path / "Plaza1_.mat")
+    (tmp_path / "Plaza1_TD.txt").write_text("1.5 2 0 5.0\n3.5 2 1 4.5\n")
+    data = rd.load_plaza(tmp_path)
+    assert data.td[:, 3].tolist() == [5.0, 4.5]           # from the text file, not the .mat
+    (tmp_path / "Plaza1_TD.txt").write_text("1.5 2 0 5.0\n3.5 2 1\n")
+    with pytest.raises(rd.RealDataError, match=r"Plaza1_TD.txt: row 2: 3 columns, expected 4"):
+        rd.load_plaza(tmp_path)
+    (tmp_path / "Plaza1_DR.txt").write_text("1 1 0\n2 nan 0\n")
+    (tmp_path / "Plaza1_TD.txt").unlink()
+    with pytest.raises(rd.RealDataError, match=r"Plaza1_DR.txt: row 2: not a finite number"):
+        rd.load_plaza(tmp_path)
+
+
 def test_plaza_replay_on_a_toy_plaza(tmp_path):
     """Ranges exact, odometry exact: the refinement stays on the truth; with a 2 m range bias
     the plain default is pulled off and the bias estimate learns the bias."""
@@ -235,6 +249,9 @@ def test_murp_single_antenna_pair_option(tmp_path):
 def test_plaza_replay_beats_dead_reckoning():
     data = rd.load_plaza(PLAZA)
     assert data.td_reordered == 2 and len(data.beacons) == 4
+    folder = rd.load_plaza(PLAZA.parent)                  # the .txt tables agree with the .mat
+    np.testing.assert_array_equal(folder.td, data.td)
+    np.testing.assert_array_equal(folder.dr, data.dr)
     rows = rp.replay_plaza_all(data, ["paper", "default+bias"])
     summary = rp.plaza_summary(rows)
     assert (summary.refined_mean < summary.local_mean).all()
