@@ -64,21 +64,20 @@ class NodeStep:
     checked: tuple[NeighbourId, ...] = ()
 
 
-def fuse_with_prediction(prev_position, prev_covariance, growth_m2: float, fix_position,
-                         fix_covariance):
-    """Kalman update of a random-walk prediction by a fix (``NodeConfig.fuse_previous``).
+def fuse_with_prediction(pred_position, pred_covariance, fix_position, fix_covariance):
+    """Kalman update of a prediction (P, from :meth:`UavNode.predict`) by a fix
+    (``NodeConfig.fuse_previous``).
 
-    P = prev_covariance + growth_m2 I; K = P (P + R)^-1 with R the fix covariance;
-    mean = prev + K (fix - prev); covariance (I - K) P, symmetrised. Works on (3,) / (3, 3) or
-    on batches (B, 3) / (B, 3, 3).
+    K = P (P + R)^-1 with R the fix covariance; mean = pred + K (fix - pred); covariance
+    (I - K) P, symmetrised. Works on (3,) / (3, 3) or on batches (B, 3) / (B, 3, 3).
     """
-    prev_position = np.asarray(prev_position, dtype=float)
-    pred = np.asarray(prev_covariance, dtype=float) + growth_m2 * np.eye(3)
+    pred_position = np.asarray(pred_position, dtype=float)
+    pred = np.asarray(pred_covariance, dtype=float)
     s = pred + np.asarray(fix_covariance, dtype=float)
     # K = P S^-1, and S, P symmetric: K^T = S^-1 P
     gain = np.swapaxes(np.linalg.solve(s, pred), -1, -2)
-    innov = np.asarray(fix_position, dtype=float) - prev_position
-    mean = prev_position + np.einsum("...ij,...j->...i", gain, innov)
+    innov = np.asarray(fix_position, dtype=float) - pred_position
+    mean = pred_position + np.einsum("...ij,...j->...i", gain, innov)
     cov = pred - gain @ pred
     return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
 
@@ -161,7 +160,7 @@ class UavNode:
             prior, mode = fix, "fix"
         if cfg.fuse_previous and self._state is not None:
             pred_pos, pred_cov = self.predict(dt_s, cfg.process_speed_mps, velocity)
-            pos, cov = fuse_with_prediction(pred_pos, pred_cov, 0.0, prior.position,
+            pos, cov = fuse_with_prediction(pred_pos, pred_cov, prior.position,
                                             prior.covariance)
             prior = Prior(pos, cov, prior.low_confidence)
         return prior, mode

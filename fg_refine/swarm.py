@@ -173,7 +173,7 @@ class SwarmNodes:
             pred_pos, pred_cov = self._predict(dt_s, self.config.process_speed_mps, velocity,
                                                velocity_cov)
             pos, cov = pos.copy(), cov.copy()
-            pos[rows], cov[rows] = fuse_with_prediction(pred_pos[rows], pred_cov[rows], 0.0,
+            pos[rows], cov[rows] = fuse_with_prediction(pred_pos[rows], pred_cov[rows],
                                                         pos[rows], cov[rows])
         return pos, cov
 

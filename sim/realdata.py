@@ -32,7 +32,7 @@ import pandas as pd
 import fg_refine as fr
 
 __all__ = ["RealDataError", "MurpTrial", "RecordedWorld", "RangeCalibration", "load_murp_trial",
-           "load_murp", "calibrate_ranges", "PlazaData", "load_plaza", "dead_reckoning",
+           "load_murp", "calibrate_ranges", "PlazaData", "load_plaza",
            "replay_plaza", "PLAZA_METHODS"]
 
 _MURP_NAME = re.compile(r"^(?P<trial>[^_]+)_base-(?P<i>\d+)_targ-(?P<j>\d+)_.*\.csv$")
@@ -316,12 +316,6 @@ def load_plaza(path) -> PlazaData:
     return PlazaData(gt, dr, drp, td, beacons, str(path), reordered)
 
 
-def dead_reckoning(data: PlazaData) -> np.ndarray:
-    """(K, 4) t, x, y, heading: the file's own dead-reckoned path DRp (the robot's odometry
-    baseline; it ends about 37 m from the truth)."""
-    return data.drp
-
-
 #: Plaza methods: the node preset, an optional robust kernel, and whether a range bias is
 #: estimated online.
 PLAZA_METHODS = {
@@ -357,7 +351,7 @@ def replay_plaza(data: PlazaData, method: str = "default", range_sigma_m: float 
         cfg = cfg.replace(refine=cfg.refine.replace(kernel=kernel))
     # the prior is odometry propagated from the previous state already: no second fusion with it
     cfg = cfg.replace(max_age_s=math.inf, fuse_previous=False)
-    drp, gt = dead_reckoning(data), data.gt
+    drp, gt = data.drp, data.gt  # the file's dead-reckoned path is the odometry
     # odometry distance travelled up to each DRp row (DR row k ends at DRp row k + 1)
     odo_m = np.r_[0.0, np.cumsum(data.dr[:, 1])][:drp.shape[0]]
 

@@ -295,7 +295,7 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
         vel_noise = np.stack([d.velocity_noise for d in draws])      # (R, T, N, 3)
         vel_cov = np.broadcast_to(fx.velocity_sigma_mps**2 * np.eye(3), (b, 3, 3))
     for t in range(epochs):
-        prev_pos = pos.copy() if world is not None else None
+        prev_pos = pos.copy() if sensed and world is not None else None
         if world is None:
             vel += accel[:, t]
             np.clip(vel, -scenario.motion.speed_clip_mps, scenario.motion.speed_clip_mps,

@@ -183,7 +183,7 @@ def test_fuse_previous_is_a_kalman_update_by_hand():
     a, b = rng.normal(size=(2, 3, 3))
     prev_cov, fix_cov = a @ a.T + 0.5 * np.eye(3), b @ b.T + 0.5 * np.eye(3)
     prev, fix = rng.normal(size=3), rng.normal(size=3)
-    mean, cov = fr.fuse_with_prediction(prev, prev_cov, 0.3, fix, fix_cov)
+    mean, cov = fr.fuse_with_prediction(prev, prev_cov + 0.3 * np.eye(3), fix, fix_cov)
     p_inv, r_inv = np.linalg.inv(prev_cov + 0.3 * np.eye(3)), np.linalg.inv(fix_cov)
     info_cov = np.linalg.inv(p_inv + r_inv)
     np.testing.assert_allclose(cov, info_cov, atol=1e-10)
