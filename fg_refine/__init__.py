@@ -13,8 +13,9 @@ times seconds.
     True
 """
 
+from . import motion
 from .batch import refine_batch
-from .config import COVARIANCE_RULES, KERNELS, NodeConfig, RefineConfig, TrustConfig
+from .config import COVARIANCE_RULES, KERNELS, MOTION_MODELS, NodeConfig, RefineConfig, TrustConfig
 from .errors import FgRefineError
 from .links import (
     PrrWindow,
@@ -35,6 +36,7 @@ __all__ = [
     "COVARIANCE_RULES",
     "KERNELS",
     "MODES",
+    "MOTION_MODELS",
     "FgRefineError",
     "Neighbour",
     "NeighbourId",
@@ -52,6 +54,7 @@ __all__ = [
     "distance_quality",
     "fuse_with_prediction",
     "link_quality",
+    "motion",
     "multilaterate",
     "refine_batch",
     "refine_uav",

@@ -15,7 +15,7 @@ from . import _validation as v
 from .errors import FgRefineError
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
-           "FLAG_RULES", "RefineConfig", "TrustConfig", "NodeConfig"]
+           "FLAG_RULES", "MOTION_MODELS", "RefineConfig", "TrustConfig", "NodeConfig"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851,
@@ -52,7 +52,18 @@ RESIDUAL_SCALES = ("range", "full")
 #: residual, so a neighbour whose lie is large in some epochs and small in others averages to a
 #: middling sbar; eps^2 keeps the size of each lie, and for an honest neighbour it is chi-square
 #: with 1 dof when the scale is right (residual_scale = "full"), which sets the false-flag rate.
+#: The ``nis`` rule's second test (TrustConfig.mean_limit): the smoothed signed residual
+#: mbar(t) = nis_eta mbar(t-1) + (1 - nis_eta) e(t), mbar(-1) = 0, with
+#: e = (d^ - ||p_ref - p^_j|| + b) / scale and b = (tr Sigma - u^T Sigma u) / (2 ||p_ref - p^_j||)
+#: the mean by which noise in the two positions (Sigma = Sigma_ref + Sigma_j) lengthens their
+#: distance (distance floored at sqrt(tr Sigma)); flag while |mbar| > mean_limit. A bias of
+#: beta sigmas on a link (a delayed or advanced ranging reply) moves eps^2 by only beta^2 on
+#: average, but mbar by beta, while mbar's spread shrinks to sqrt((1 - eta) / (1 + eta)) of one
+#: residual's for independent residuals.
 FLAG_RULES = ("score", "nis")
+
+#: How a node carries its state between epochs (NodeConfig.motion_model).
+MOTION_MODELS = ("random_walk", "constant_velocity")
 
 
 class _Validated:
@@ -175,6 +186,9 @@ class TrustConfig(_Validated):
     nis_eta : the memory of nbar in [0, 1) (``nis`` rule).
     nis_limit : flag while nbar > nis_limit (``nis`` rule, > 0; nbar is 1 on average for an
         honest neighbour).
+    mean_limit : the ``nis`` rule also flags while |mbar| > mean_limit (see FLAG_RULES; > 0,
+        inf turns the test off). With ``residual_scale = "range"`` no covariance is counted
+        (b = 0, residuals over sigma_d).
     """
 
     enabled: bool = True
@@ -186,12 +200,15 @@ class TrustConfig(_Validated):
     flag_rule: str = "nis"
     nis_eta: float = 0.9
     nis_limit: float = 2.5
+    mean_limit: float = math.inf
 
     def __post_init__(self) -> None:
         v.choice("TrustConfig.residual_scale", self.residual_scale, RESIDUAL_SCALES)
         v.choice("TrustConfig.flag_rule", self.flag_rule, FLAG_RULES)
         v.real("TrustConfig.nis_eta", self.nis_eta, low=0.0, high=1.0, high_open=True)
         v.real("TrustConfig.nis_limit", self.nis_limit, low=0.0, low_open=True)
+        v.real("TrustConfig.mean_limit", self.mean_limit, low=0.0, low_open=True,
+               allow_inf=True)
         if not isinstance(self.enabled, bool):
             raise FgRefineError(f"TrustConfig.enabled must be a bool, got {self.enabled!r}")
         v.real("TrustConfig.lam", self.lam, low=0.0, low_open=True)
@@ -204,7 +221,7 @@ class TrustConfig(_Validated):
         """lambda = 2, eta = 0.8, s_min = 0.2, sbar starting at 0.8, residuals in sigma_d, flag
         while sbar < s_min."""
         return cls(enabled=True, lam=2.0, eta=0.8, s_min=0.2, initial=0.8, residual_scale="range",
-                   flag_rule="score")
+                   flag_rule="score", mean_limit=math.inf)
 
 
 @dataclass(frozen=True)
@@ -215,7 +232,9 @@ class NodeConfig(_Validated):
     ------
     refine, trust : the configs of Algorithm 1 and Algorithm 3.
     gamma_boot : covariance inflation (>= 1) for a low-confidence fix (flagged by its stack, or
-        trace(Sigma~) > sigma_max_m2).
+        trace(Sigma~) > sigma_max_m2). The default, 1, believes the covariance a fix reports
+        (its fusion with the previous state then weighs it); the published 50 discards most of
+        a weak fix, which its prior of the fix alone needed.
     gamma_loss : covariance inflation (>= 1) of the previous refined state when the fix is missing.
     sigma_max_m2 : Sigma_max, the trace (m^2) above which a fix counts as low-confidence; inf
         leaves the decision to ``Prior.low_confidence`` alone.
@@ -241,6 +260,17 @@ class NodeConfig(_Validated):
     trust_reference : where Algorithm 3 measures residuals: ``fix`` (published: the fix as
         reported, else the previous refined position with this epoch's prior covariance) or
         ``prior`` (this epoch's prior, after Algorithm 2 and ``fuse_previous``).
+    motion_model : how the previous state is carried to now, for ``fuse_previous`` and a missing
+        fix. ``random_walk``: the position alone, its covariance grown as described under
+        ``fuse_previous`` and ``loss_prior``. ``constant_velocity``: the node also estimates its
+        velocity (fg_refine.motion): p + v dt with the covariance of a white acceleration of
+        accel_sigma_mps2; a fix is a Kalman update of (p, v), a missing fix leaves the
+        prediction as the prior (loss_speed_mps and gamma_loss are not used), and the refined
+        position updates v through its correlation with p. Needs ``fuse_previous`` and the
+        ``motion`` loss prior and the ``prior`` no-neighbour rule.
+    speed_sigma_mps : the velocity's standard deviation (m/s per axis, > 0) before the node has
+        seen any motion (``constant_velocity``): the swarm's spread of speeds.
+    accel_sigma_mps2 : the white acceleration (m/s^2 per axis, > 0) of ``constant_velocity``.
     select_unflagged : False (published): selection keeps the best n links and trust checks
         those n. True: trust checks every fresh message of good enough quality, and the budget n
         goes to the best links among the neighbours not flagged (flagged ones fill any slots
@@ -249,7 +279,7 @@ class NodeConfig(_Validated):
 
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(unreported_variance_m2=100.0))
     trust: TrustConfig = field(default_factory=TrustConfig)
-    gamma_boot: float = 50.0
+    gamma_boot: float = 1.0
     gamma_loss: float = 200.0
     sigma_max_m2: float = math.inf
     max_age_s: float = 1.5
@@ -264,6 +294,9 @@ class NodeConfig(_Validated):
     process_speed_mps: float = 2.0
     neighbour_speed_mps: float = 2.0
     trust_reference: str = "fix"
+    motion_model: str = "random_walk"
+    speed_sigma_mps: float = 1.0
+    accel_sigma_mps2: float = 0.5
 
     def __post_init__(self) -> None:
         if not isinstance(self.refine, RefineConfig):
@@ -289,6 +322,17 @@ class NodeConfig(_Validated):
         v.real("NodeConfig.process_speed_mps", self.process_speed_mps, low=0.0, low_open=True)
         v.real("NodeConfig.neighbour_speed_mps", self.neighbour_speed_mps, low=0.0)
         v.choice("NodeConfig.trust_reference", self.trust_reference, ("fix", "prior"))
+        v.choice("NodeConfig.motion_model", self.motion_model, MOTION_MODELS)
+        v.real("NodeConfig.speed_sigma_mps", self.speed_sigma_mps, low=0.0, low_open=True)
+        v.real("NodeConfig.accel_sigma_mps2", self.accel_sigma_mps2, low=0.0, low_open=True)
+        if self.motion_model == "constant_velocity" and not (
+                self.fuse_previous and self.loss_prior == "motion"
+                and self.no_neighbour_rule == "prior"):
+            raise FgRefineError("NodeConfig.motion_model='constant_velocity' needs "
+                                "fuse_previous=True, loss_prior='motion' and "
+                                "no_neighbour_rule='prior', got "
+                                f"{self.fuse_previous!r}, {self.loss_prior!r}, "
+                                f"{self.no_neighbour_rule!r}")
 
     @classmethod
     def paper(cls) -> NodeConfig:
@@ -299,4 +343,4 @@ class NodeConfig(_Validated):
                    gamma_loss=200.0, sigma_max_m2=math.inf, max_age_s=1.5, max_neighbours=6,
                    min_quality=0.0, no_neighbour_rule="fix_or_previous", loss_prior="scale",
                    select_unflagged=False, fuse_previous=False, neighbour_speed_mps=0.0,
-                   trust_reference="fix")
+                   trust_reference="fix", motion_model="random_walk")

@@ -6,12 +6,15 @@ One epoch, ``UavNode.step(fix, neighbours, now)``:
 
 1. Prior (Algorithm 2). Loss (no fix): p~ = p^(t-1), Sigma~ = gamma_loss Sigma^(t-1).
    No fix and no state at all: closed-form multilateration (fg_refine.multilat) from four or
-   more well-spread neighbours, its covariance times gamma_boot.
+   more well-spread neighbours, its covariance times MULTILATERATION_INFLATION.
    Low confidence (``fix.low_confidence`` or tr(Sigma~) > Sigma_max): Sigma~ <- gamma_boot Sigma~.
-   Otherwise the fix as it is.
+   Otherwise the fix as it is. With ``fuse_previous`` the fix is fused with the previous state
+   carried to now (a random walk, or with ``motion_model = "constant_velocity"`` the node's
+   own position-and-velocity filter, fg_refine.motion).
 2. Selection: drop messages older than Delta_max, links below the minimum quality, keep the top n
    by quality (each neighbour's ``weight`` is its link quality q_ij here).
-3. Trust (Algorithm 3) against p_ref = the fix if there is one, else p^(t-1): omega_ij, F_i(t).
+3. Trust (Algorithm 3) against p_ref = the fix if there is one, else the prior of step 1
+   (p^(t-1) under the published rules): omega_ij, F_i(t).
    With ``select_unflagged``, steps 2 and 3 swap: trust checks every fresh message, then the top
    n go to unflagged neighbours first.
 4. Refinement (Algorithm 1) with the prior of step 1 and the weights of step 3.
@@ -25,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validation as v
+from . import motion
 from .config import NodeConfig
 from .errors import FgRefineError
 from .links import select_neighbours
@@ -39,6 +43,11 @@ __all__ = ["UavNode", "NodeStep", "MODES", "fuse_with_prediction"]
 #: previous refined state standing in for a missing fix, or (no fix and no state at all) a
 #: closed-form multilateration from four or more well-spread neighbours.
 MODES = ("fix", "low_confidence", "loss", "multilateration")
+
+#: A multilaterated start rests on the very ranges the graph then uses, so its covariance (the
+#: range information at the solution) is inflated by this before it becomes the prior: it is
+#: mostly a starting point (the published gamma_boot).
+MULTILATERATION_INFLATION = 50.0
 
 
 @dataclass(frozen=True)
@@ -110,6 +119,30 @@ class UavNode:
         self.trust = TrustTracker(config.trust)
         self._state = _as_state("initial", initial)
         self._last_now: float | None = None
+        # (p, v) and its 6 x 6 covariance for motion_model = "constant_velocity"
+        self._motion: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def velocity(self) -> Velocity | None:
+        """The estimated velocity (m/s) and its covariance (``constant_velocity`` only; None
+        before the first step or with the random walk)."""
+        if self._motion is None:
+            return None
+        x, p6 = self._motion
+        return Velocity(x[3:], p6[3:, 3:])
+
+    def _carried_motion(self, dt_s: float | None, velocity: Velocity | None):
+        """``constant_velocity``: (p, v) predicted to now, updated by a measured velocity."""
+        cfg = self.config
+        state6 = self._motion
+        if state6 is None:  # the first step from the initial state
+            state6 = motion.initial_motion(self._state.position, self._state.covariance,
+                                           cfg.speed_sigma_mps)
+        dt = cfg.default_dt_s if dt_s is None else dt_s
+        x, p6 = motion.predict(*state6, dt, cfg.accel_sigma_mps2)
+        if velocity is not None:
+            x, p6 = motion.update(x, p6, velocity.velocity, velocity.covariance, "velocity")
+        return x, p6
 
     @property
     def state(self) -> RefinedState | None:
@@ -135,12 +168,19 @@ class UavNode:
 
         ``dt_s``: seconds since the previous state (for ``loss_prior = "motion"`` and
         ``fuse_previous``; None takes ``default_dt_s``). ``velocity``: the UAV's own measured
-        velocity, which replaces the random walk of those two predictions (see :meth:`predict`);
-        the published rules (``scale`` loss, no fusion) do not use it.
+        velocity, which replaces the random walk of those two predictions (see :meth:`predict`),
+        or with ``constant_velocity`` updates the estimated one; the published rules (``scale``
+        loss, no fusion) do not use it. The node's state is not changed.
         """
+        prior, mode, _ = self._prior(fix, dt_s, velocity)
+        return prior, mode
+
+    def _prior(self, fix, dt_s, velocity):
+        """(prior, mode, the (p, v) state behind the prior or None): see bootstrap_prior."""
         cfg = self.config
         if velocity is not None and not isinstance(velocity, Velocity):
             raise FgRefineError(f"velocity must be a Velocity or None, got {velocity!r}")
+        constant_velocity = cfg.motion_model == "constant_velocity"
         if fix is None:
             if self._state is None:
                 raise FgRefineError(
@@ -148,9 +188,12 @@ class UavNode:
                     "node an initial state (UavNode(config, initial=Prior(...)))"
                 )
             prev = self._state
+            if constant_velocity:
+                x, p6 = self._carried_motion(dt_s, velocity)
+                return Prior(x[:3], p6[:3, :3]), "loss", (x, p6)
             if cfg.loss_prior == "motion":
-                return Prior(*self.predict(dt_s, cfg.loss_speed_mps, velocity)), "loss"
-            return Prior(prev.position, cfg.gamma_loss * prev.covariance), "loss"
+                return Prior(*self.predict(dt_s, cfg.loss_speed_mps, velocity)), "loss", None
+            return Prior(prev.position, cfg.gamma_loss * prev.covariance), "loss", None
         if not isinstance(fix, Prior):
             raise FgRefineError(f"fix must be a Prior or None, got {fix!r}")
         if fix.low_confidence or float(np.trace(fix.covariance)) > cfg.sigma_max_m2:
@@ -158,12 +201,21 @@ class UavNode:
                 "low_confidence"
         else:
             prior, mode = fix, "fix"
+        if constant_velocity:
+            if self._state is None:
+                state6 = motion.initial_motion(prior.position, prior.covariance,
+                                               cfg.speed_sigma_mps)
+            else:
+                state6 = motion.update(*self._carried_motion(dt_s, velocity), prior.position,
+                                       prior.covariance, "position")
+            x, p6 = state6
+            return Prior(x[:3], p6[:3, :3], prior.low_confidence), mode, state6
         if cfg.fuse_previous and self._state is not None:
             pred_pos, pred_cov = self.predict(dt_s, cfg.process_speed_mps, velocity)
             pos, cov = fuse_with_prediction(pred_pos, pred_cov, prior.position,
                                             prior.covariance)
             prior = Prior(pos, cov, prior.low_confidence)
-        return prior, mode
+        return prior, mode, None
 
     def step(self, fix: Prior | None, neighbours: Iterable, now: float | None = None,
              velocity: Velocity | None = None) -> NodeStep:
@@ -188,7 +240,8 @@ class UavNode:
         if fix is None and self._state is None:
             # No fix and no history: bootstrap from the neighbours' ranges alone, if they
             # surround the UAV well enough; the estimate rests on the same ranges the graph
-            # uses next, so it enters as a prior inflated by gamma_boot (mostly a start point).
+            # uses next, so it enters as a prior inflated by MULTILATERATION_INFLATION (mostly a
+            # start point).
             fresh = select_neighbours(items, max(len(items), 1), cfg.min_quality, now=now,
                                       max_age_s=cfg.max_age_s)
             found = multilaterate(fresh)
@@ -197,10 +250,14 @@ class UavNode:
                     "fix is None, the node has no previous state, and fewer than four "
                     "well-spread neighbours can place it; pass a fix, or give the node an "
                     "initial state (UavNode(config, initial=Prior(...)))")
-            self._state = RefinedState(found[0], cfg.gamma_boot * found[1])
-            prior, mode = Prior(found[0], cfg.gamma_boot * found[1], True), "multilateration"
+            cov = MULTILATERATION_INFLATION * found[1]
+            self._state = RefinedState(found[0], cov)
+            prior, mode = Prior(found[0], cov, True), "multilateration"
+            state6 = (motion.initial_motion(prior.position, prior.covariance,
+                                            cfg.speed_sigma_mps)
+                      if cfg.motion_model == "constant_velocity" else None)
         else:
-            prior, mode = self.bootstrap_prior(fix, dt, velocity)
+            prior, mode, state6 = self._prior(fix, dt, velocity)
         budget = max(len(items), 1) if cfg.select_unflagged else cfg.max_neighbours
         selected = select_neighbours(
             items, budget, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
@@ -218,17 +275,15 @@ class UavNode:
                 state = RefinedState(kept.position, kept.covariance)
             else:
                 state = RefinedState(prior.position, prior.covariance)
-            self._state = state
+            self._remember(state, state6)
             return NodeStep(state, {}, frozenset(), prior, mode, (), ())
         # The reference and its uncertainty: the fix as reported (not Algorithm 2's inflation,
         # which is a choice to distrust it in the refinement), else the prior of this epoch.
         # With trust_reference = "prior", the prior of this epoch (fused, with fuse_previous).
-        if cfg.trust_reference == "prior":
+        if cfg.trust_reference == "prior" or fix is None:
             reference, reference_cov = prior.position, prior.covariance
-        elif fix is not None:
-            reference, reference_cov = fix.position, fix.covariance
         else:
-            reference, reference_cov = self._state.position, prior.covariance
+            reference, reference_cov = fix.position, fix.covariance
         update = self.trust.update(reference, selected, reference_cov)
         checked = tuple(nb.id for nb in selected)
         if cfg.select_unflagged:
@@ -238,6 +293,13 @@ class UavNode:
         weights = {nb.id: update.weights[nb.id] for nb in selected}
         weighted = [nb.with_weight(weights[nb.id]) for nb in selected]
         state = refine_uav(prior, weighted, cfg.refine)
-        self._state = state
+        self._remember(state, state6)
         return NodeStep(state, weights, update.flagged, prior, mode,
                         tuple(nb.id for nb in selected), checked)
+
+    def _remember(self, state: RefinedState, state6) -> None:
+        """Keep the refined state; with ``constant_velocity`` carry its news to the velocity."""
+        self._state = state
+        if state6 is not None:
+            self._motion = motion.condition_on_position(*state6, state.position,
+                                                        state.covariance)

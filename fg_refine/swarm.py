@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import motion
 from .batch import BatchProblems, solve_batch
 from .config import NodeConfig
 from .errors import FgRefineError
@@ -129,7 +130,12 @@ class SwarmNodes:
         self.id_space = int(id_space)
         self.trust = _PairStore(config.trust.initial)
         self.nis = _PairStore(1.0)
+        self.mean = _PairStore(0.0)
         self._last_now: float | None = None
+        # (p, v) per row and its 6 x 6 covariance, for motion_model = "constant_velocity"
+        self.motion = (motion.initial_motion(self.position, self.covariance,
+                                             config.speed_sigma_mps)
+                       if config.motion_model == "constant_velocity" else None)
 
     def _predict(self, dt_s, speed_mps, velocity, velocity_cov):
         """UavNode.predict for all rows: a random walk, or v dt with dt^2 Sigma_v."""
@@ -144,12 +150,32 @@ class SwarmNodes:
         """Algorithm 2 for all rows: prior mean (B, 3), covariance (B, 3, 3), mode codes (B,).
         ``velocity`` (B, 3) m/s and ``velocity_cov`` (B, 3, 3): each row's measured velocity
         (see UavNode.bootstrap_prior), or None."""
+        pos, cov, mode, _ = self._bootstrap(fix_available, fix_position, fix_covariance,
+                                            fix_low_confidence, dt_s, velocity, velocity_cov)
+        return pos, cov, mode
+
+    def _bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
+                   dt_s, velocity, velocity_cov):
+        """bootstrap, and with ``constant_velocity`` the (p, v) state behind each prior."""
         cfg = self.config
         trace = np.trace(fix_covariance, axis1=1, axis2=2)
         low = fix_available & (fix_low_confidence | (trace > cfg.sigma_max_m2))
         loss = ~fix_available
         mode = np.where(loss, MODE_CODES["loss"], np.where(low, MODE_CODES["low_confidence"],
                                                            MODE_CODES["fix"]))
+        if self.motion is not None:
+            dt = cfg.default_dt_s if dt_s is None else dt_s
+            x, p6 = motion.predict(*self.motion, dt, cfg.accel_sigma_mps2)
+            if velocity is not None:
+                x, p6 = motion.update(x, p6, velocity, velocity_cov, "velocity")
+            rows = np.flatnonzero(fix_available)
+            if rows.size:
+                fix_cov = fix_covariance[rows] * np.where(low[rows], cfg.gamma_boot,
+                                                          1.0)[:, None, None]
+                x, p6 = x.copy(), p6.copy()
+                x[rows], p6[rows] = motion.update(x[rows], p6[rows], fix_position[rows],
+                                                  fix_cov, "position")
+            return x[:, :3].copy(), p6[:, :3, :3].copy(), mode, (x, p6)
         pos = np.where(loss[:, None], self.position, fix_position)
         if cfg.loss_prior == "motion":
             lost_pos, lost = self._predict(dt_s, cfg.loss_speed_mps, velocity, velocity_cov)
@@ -158,13 +184,13 @@ class SwarmNodes:
                            fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None])
             if cfg.fuse_previous:
                 pos, cov = self._fuse(fix_available, pos, cov, dt_s, velocity, velocity_cov)
-            return pos, cov, mode
+            return pos, cov, mode, None
         scale = np.where(loss, cfg.gamma_loss, np.where(low, cfg.gamma_boot, 1.0))
         base = np.where(loss[:, None, None], self.covariance, fix_covariance)
         cov = base * scale[:, None, None]
         if cfg.fuse_previous:
             pos, cov = self._fuse(fix_available, pos, cov, dt_s, velocity, velocity_cov)
-        return pos, cov, mode
+        return pos, cov, mode, None
 
     def _fuse(self, fix_available, pos, cov, dt_s, velocity=None, velocity_cov=None):
         """``fuse_previous``: rows with a fix fuse it with the previous state's prediction."""
@@ -189,9 +215,9 @@ class SwarmNodes:
         dt = now - self._last_now if (now is not None and self._last_now is not None) else None
         if now is not None:
             self._last_now = now
-        prior_pos, prior_cov, mode = self.bootstrap(fix_available, fix_position, fix_covariance,
-                                                    np.asarray(fix_low_confidence, dtype=bool),
-                                                    dt, velocity, velocity_cov)
+        prior_pos, prior_cov, mode, state6 = self._bootstrap(
+            fix_available, fix_position, fix_covariance,
+            np.asarray(fix_low_confidence, dtype=bool), dt, velocity, velocity_cov)
 
         # Selection: fresh, good enough, the best n by quality (ties by id).
         valid = cand.ids >= 0
@@ -224,21 +250,26 @@ class SwarmNodes:
         else:
             sel_cov = None
 
-        # Trust (Algorithm 3) against the fix, else the previous refined position.
+        # Trust (Algorithm 3) against the fix, else the prior (the previous refined position
+        # under the published rules).
         by_prior = cfg.trust_reference == "prior"
         ref = prior_pos if by_prior else np.where(fix_available[:, None], fix_position,
-                                                  self.position)
+                                                  prior_pos)
         diff = ref[:, None, :] - sel_pos
         dist = np.sqrt(np.einsum("bkd,bkd->bk", diff, diff))
         tc = cfg.trust
         scale = np.where(sel_valid, sel_sigma, 1.0)
+        trace = los = np.zeros(dist.shape)  # no covariance counted on the range scale
         if tc.residual_scale == "full":
             ref_cov = prior_cov if by_prior else np.where(fix_available[:, None, None],
                                                           fix_covariance, prior_cov)
             var = scale**2 + _los_variance(ref, sel_pos, np.broadcast_to(
                 ref_cov[:, None], sel_pos.shape + (3,)))
+            trace = np.broadcast_to(np.trace(ref_cov, axis1=1, axis2=2)[:, None], dist.shape)
             if sel_cov is not None:
                 var += _los_variance(ref, sel_pos, sel_cov)
+                trace = trace + np.trace(sel_cov, axis1=2, axis2=3)
+            los = var - scale**2
             scale = np.sqrt(np.maximum(var, 0.0))
         eps = np.abs(dist - sel_range) / scale
         if tc.enabled:
@@ -253,6 +284,14 @@ class SwarmNodes:
                                    + (1.0 - tc.nis_eta) * (eps * eps)[sel_valid])
                 self.nis.set(keys, nbar[sel_valid])
                 flagged = sel_valid & (nbar > tc.nis_limit)
+                if np.isfinite(tc.mean_limit):  # TrustTracker.update, the mean test
+                    floor = np.maximum(np.maximum(dist, np.sqrt(trace)), 1e-12)
+                    e = (sel_range - dist + (trace - los) / (2.0 * floor)) / scale
+                    mbar = np.zeros(sel_ids.shape)
+                    mbar[sel_valid] = (tc.nis_eta * self.mean.get(keys)
+                                       + (1.0 - tc.nis_eta) * e[sel_valid])
+                    self.mean.set(keys, mbar[sel_valid])
+                    flagged |= sel_valid & (np.abs(mbar) > tc.mean_limit)
             else:
                 flagged = sel_valid & (sbar < tc.s_min)
             weight = np.where(flagged, 0.0, sel_q * sbar)
@@ -309,5 +348,7 @@ class SwarmNodes:
                 position[lonely] = prior_pos[lonely]
                 covariance[lonely] = prior_cov[lonely]
         self.position, self.covariance = position, covariance
+        if state6 is not None:
+            self.motion = motion.condition_on_position(*state6, position, covariance)
         return SwarmStep(position.copy(), covariance.copy(), mode, sel_ids, weight, flagged,
                          n_used, iterations, converged, checked, checked_flagged)

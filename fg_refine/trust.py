@@ -9,6 +9,8 @@ the previous refined position):
     j in F_i(t)  iff  sbar_ij < s_min                              flagged (published rule)
     nbar_ij = eta_n nbar_ij(t-1) + (1 - eta_n) eps_ij^2            smoothed NIS, nbar(-1) = 1
     j in F_i(t)  iff  nbar_ij > nis_limit                          flagged (``nis`` rule)
+    mbar_ij = eta_n mbar_ij(t-1) + (1 - eta_n) e_ij                smoothed signed residual,
+    j in F_i(t)  iff  |mbar_ij| > mean_limit  (also, ``nis`` rule)   e and b in FLAG_RULES
     omega_ij = q_ij sbar_ij,  and 0 for j in F_i(t)                influence weight
 """
 
@@ -17,6 +19,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from . import _validation as v
 from .config import TrustConfig
@@ -32,7 +36,8 @@ class TrustUpdate:
     """What one trust update found, keyed by neighbour id (the neighbours of that update).
 
     ``residuals`` eps (sigmas), ``scores`` s, ``smoothed`` sbar, ``weights`` omega, the
-    ``flagged`` set F_i(t) and, for the ``nis`` flag rule, ``nis`` nbar (else empty).
+    ``flagged`` set F_i(t) and, for the ``nis`` flag rule, ``nis`` nbar and (with a finite
+    ``mean_limit``) ``mean`` mbar (else empty).
     """
 
     residuals: Mapping[NeighbourId, float]
@@ -41,6 +46,7 @@ class TrustUpdate:
     weights: Mapping[NeighbourId, float]
     flagged: frozenset[NeighbourId]
     nis: Mapping[NeighbourId, float] = field(default_factory=dict)
+    mean: Mapping[NeighbourId, float] = field(default_factory=dict)
 
 
 class TrustTracker:
@@ -58,6 +64,7 @@ class TrustTracker:
         self.config = config
         self._sbar: dict[NeighbourId, float] = {}
         self._nbar: dict[NeighbourId, float] = {}
+        self._mbar: dict[NeighbourId, float] = {}
 
     def smoothed(self, neighbour_id: NeighbourId) -> float:
         """Current sbar of a neighbour (``initial`` if never checked; 1 with trust disabled)."""
@@ -75,9 +82,11 @@ class TrustTracker:
         if neighbour_id is None:
             self._sbar.clear()
             self._nbar.clear()
+            self._mbar.clear()
         else:
             self._sbar.pop(neighbour_id, None)
             self._nbar.pop(neighbour_id, None)
+            self._mbar.pop(neighbour_id, None)
 
     def update(self, reference: Iterable[float], neighbours: Iterable[Neighbour],
                reference_covariance=None) -> TrustUpdate:
@@ -101,18 +110,24 @@ class TrustTracker:
         weights: dict[NeighbourId, float] = {}
         flagged: set[NeighbourId] = set()
         nis: dict[NeighbourId, float] = {}
+        mean: dict[NeighbourId, float] = {}
         by_nis = cfg.enabled and cfg.flag_rule == "nis"
+        by_mean = by_nis and math.isfinite(cfg.mean_limit)
         for nb in items:
             diff = ref - nb.position
+            dist = math.sqrt(float(diff @ diff))
             scale = nb.range_sigma
+            trace = 0.0
             if full:
                 var = nb.range_sigma**2
                 if nb.covariance is not None:
                     var += line_of_sight_variance(ref, nb.position, nb.covariance)
+                    trace += float(np.trace(nb.covariance))
                 if ref_cov is not None:
                     var += line_of_sight_variance(ref, nb.position, ref_cov)
+                    trace += float(np.trace(ref_cov))
                 scale = math.sqrt(max(var, 0.0))
-            eps = abs(math.sqrt(float(diff @ diff)) - nb.range) / scale
+            eps = abs(dist - nb.range) / scale
             s = math.exp(-eps * eps / two_lam_sq)
             residuals[nb.id] = eps
             scores[nb.id] = s
@@ -128,6 +143,16 @@ class TrustTracker:
                 self._nbar[nb.id] = nbar
                 nis[nb.id] = nbar
                 bad = nbar > cfg.nis_limit
+                if by_mean:
+                    # b: how much the position noise lengthens the distance on average
+                    los = var - nb.range_sigma**2 if full else 0.0
+                    b = (trace - los) / (2.0 * max(dist, math.sqrt(trace), 1e-12))
+                    e = (nb.range - dist + b) / scale
+                    mbar = (cfg.nis_eta * self._mbar.get(nb.id, 0.0)
+                            + (1.0 - cfg.nis_eta) * e)
+                    self._mbar[nb.id] = mbar
+                    mean[nb.id] = mbar
+                    bad = bad or abs(mbar) > cfg.mean_limit
             else:
                 bad = cfg.enabled and sbar < cfg.s_min
             if bad:
@@ -135,6 +160,6 @@ class TrustTracker:
                 weights[nb.id] = 0.0
             else:
                 weights[nb.id] = nb.weight * sbar
-        return TrustUpdate(residuals, scores, smoothed, weights, frozenset(flagged), nis)
+        return TrustUpdate(residuals, scores, smoothed, weights, frozenset(flagged), nis, mean)
 
 

@@ -80,7 +80,8 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
         trust = trust.replace(flag_rule=rf.trust_flag_rule)
     for key, field_name in (("trust_lambda", "lam"), ("trust_eta", "eta"),
                             ("trust_initial", "initial"), ("trust_nis_eta", "nis_eta"),
-                            ("trust_nis_limit", "nis_limit")):
+                            ("trust_nis_limit", "nis_limit"),
+                            ("trust_mean_limit", "mean_limit")):
         if getattr(rf, key) != -1.0:
             trust = trust.replace(**{field_name: float(getattr(rf, key))})
     refine = base.refine
@@ -102,7 +103,10 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
             extra[key] = getattr(rf, key) == "true"
     if rf.trust_reference:
         extra["trust_reference"] = rf.trust_reference
-    for key in ("process_speed_mps", "neighbour_speed_mps"):
+    if rf.motion_model:
+        extra["motion_model"] = rf.motion_model
+    for key in ("process_speed_mps", "neighbour_speed_mps", "speed_sigma_mps",
+                "accel_sigma_mps2", "gamma_boot"):
         if getattr(rf, key) >= 0:
             extra[key] = float(getattr(rf, key))
     if extra.get("fuse_previous", base.fuse_previous):

@@ -232,10 +232,13 @@ class Refine:
 
     - RefineConfig: ``kernel``, ``neighbour_uncertainty``, ``unreported_variance_m2``;
     - TrustConfig: ``residual_scale``, ``trust_flag_rule`` (flag_rule), ``trust_lambda`` (lam),
-      ``trust_eta`` (eta), ``trust_initial`` (initial), ``trust_nis_eta``, ``trust_nis_limit``;
-    - NodeConfig: ``loss_prior``, ``loss_speed_mps``, ``process_speed_mps``,
+      ``trust_eta`` (eta), ``trust_initial`` (initial), ``trust_nis_eta``, ``trust_nis_limit``,
+      ``trust_mean_limit`` (mean_limit; inf for off);
+    - NodeConfig: ``gamma_boot`` (>= 1), ``loss_prior``, ``loss_speed_mps``, ``process_speed_mps``,
       ``neighbour_speed_mps`` (m/s per axis), ``select_unflagged``, ``fuse_previous``
-      ("true" or "false"), ``trust_reference`` ("fix" or "prior").
+      ("true" or "false"), ``trust_reference`` ("fix" or "prior"), ``motion_model``
+      ("random_walk" or "constant_velocity"), ``speed_sigma_mps`` (m/s),
+      ``accel_sigma_mps2`` (m/s^2).
 
     Values out of an option's own range are refused by fg_refine when the node is made."""
 
@@ -258,9 +261,20 @@ class Refine:
     neighbour_speed_mps: float = -1.0
     trust_nis_eta: float = -1.0
     trust_nis_limit: float = -1.0
+    motion_model: str = ""
+    speed_sigma_mps: float = -1.0
+    accel_sigma_mps2: float = -1.0
+    gamma_boot: float = -1.0
+    trust_mean_limit: float = -1.0
 
     def __post_init__(self) -> None:
-        from fg_refine.config import FLAG_RULES, KERNELS, NEIGHBOUR_UNCERTAINTY, RESIDUAL_SCALES
+        from fg_refine.config import (
+            FLAG_RULES,
+            KERNELS,
+            MOTION_MODELS,
+            NEIGHBOUR_UNCERTAINTY,
+            RESIDUAL_SCALES,
+        )
 
         _check(isinstance(self.unreported_variance_m2, float | int)
                and not isinstance(self.unreported_variance_m2, bool)
@@ -270,11 +284,16 @@ class Refine:
         for key, high in (("trust_lambda", math.inf), ("trust_eta", 1.0),
                           ("trust_initial", 1.0), ("trust_nis_eta", 1.0),
                           ("trust_nis_limit", math.inf), ("loss_speed_mps", math.inf),
-                          ("process_speed_mps", math.inf), ("neighbour_speed_mps", math.inf)):
+                          ("process_speed_mps", math.inf), ("neighbour_speed_mps", math.inf),
+                          ("speed_sigma_mps", math.inf), ("accel_sigma_mps2", math.inf),
+                          ("trust_mean_limit", math.inf)):
             value = getattr(self, key)
             ok = isinstance(value, float | int) and not isinstance(value, bool) and (
                 value == -1.0 or 0.0 <= value <= high)
             _check(ok, f"refine.{key}", value, f"in [0, {high}] (or left out for the preset's)")
+        _check(isinstance(self.gamma_boot, float | int) and not isinstance(self.gamma_boot, bool)
+               and (self.gamma_boot >= 1.0 or self.gamma_boot == -1.0), "refine.gamma_boot",
+               self.gamma_boot, ">= 1 (or left out for the preset's)")
         _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
         _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
         for key, options in (("kernel", KERNELS), ("neighbour_uncertainty", NEIGHBOUR_UNCERTAINTY),
@@ -283,6 +302,7 @@ class Refine:
                              ("select_unflagged", ("true", "false")),
                              ("fuse_previous", ("true", "false")),
                              ("trust_reference", ("fix", "prior")),
+                             ("motion_model", MOTION_MODELS),
                              ("loss_prior", ("scale", "motion"))):
             value = getattr(self, key)
             _check(value == "" or value in options, f"refine.{key}", value,

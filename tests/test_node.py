@@ -172,7 +172,7 @@ def test_default_and_paper_presets_differ_only_where_documented():
 def test_fuse_previous_is_a_kalman_update_by_hand():
     # previous state 0 with covariance I; 1 s at 2 m/s per axis: P = I + 4 I = 5 I.
     # fix at (6, 0, 0) with covariance 5 I: K = 1/2, prior (3, 0, 0), covariance 2.5 I.
-    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0)
+    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0, gamma_boot=50.0)
     node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
     prior, mode = node.bootstrap_prior(fr.Prior([6.0, 0.0, 0.0], 5.0 * np.eye(3)), dt_s=1.0)
     assert mode == "fix"
@@ -234,12 +234,13 @@ def test_velocity_replaces_the_random_walk_by_hand():
         fr.Velocity([1.0, 0.0, 0.0], -np.eye(3))
 
 
-def test_swarm_nodes_match_uav_nodes_with_a_velocity_sensor():
+@pytest.mark.parametrize("motion_model", ["random_walk", "constant_velocity"])
+def test_swarm_nodes_match_uav_nodes_with_a_velocity_sensor(motion_model):
     from fg_refine.swarm import Candidates, SwarmNodes
 
     rng = np.random.default_rng(8)
     b, c = 25, 5
-    cfg = fr.NodeConfig()
+    cfg = fr.NodeConfig(motion_model=motion_model)
     truth = rng.uniform(0, 40, (b, 3))
     cov0 = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
     init = truth + rng.normal(0, 2, (b, 3))
@@ -270,3 +271,80 @@ def test_swarm_nodes_match_uav_nodes_with_a_velocity_sensor():
             np.testing.assert_allclose(out.position[k], ref.state.position, atol=1e-6)
             np.testing.assert_allclose(out.covariance[k], ref.state.covariance, rtol=1e-5,
                                        atol=1e-9)
+
+
+CV = dict(motion_model="constant_velocity", speed_sigma_mps=1.0, accel_sigma_mps2=0.5)
+
+
+def test_constant_velocity_prior_by_hand():
+    # state 0 with covariance I, velocity unknown (1 m/s per axis); 2 s at sigma_a = 0.5:
+    # P_pp = I + 4 * 1 I + 0.25 * 16 / 4 I = 6 I, the fix (4, 0, 0) with 6 I: the midpoint
+    cfg = fr.NodeConfig(**CV)
+    node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
+    prior, mode = node.bootstrap_prior(None, dt_s=2.0)
+    assert mode == "loss"
+    np.testing.assert_allclose(prior.position, np.zeros(3), atol=1e-12)
+    np.testing.assert_allclose(prior.covariance, 6.0 * np.eye(3), atol=1e-12)
+    prior, mode = node.bootstrap_prior(fr.Prior([4.0, 0.0, 0.0], 6.0 * np.eye(3)), dt_s=2.0)
+    assert mode == "fix"
+    np.testing.assert_allclose(prior.position, [2.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(prior.covariance, 3.0 * np.eye(3), atol=1e-12)
+    assert node.velocity is None  # bootstrap_prior changes nothing
+
+
+def test_constant_velocity_learns_the_velocity():
+    # a UAV flying (1, -0.5, 0.2) m/s with 1 m fixes and no neighbours: the estimated velocity
+    # converges to the truth, the random walk's position lags behind it
+    v = np.array([1.0, -0.5, 0.2])
+    rng = np.random.default_rng(11)
+    cv = fr.UavNode(fr.NodeConfig(**{**CV, "accel_sigma_mps2": 0.05}),
+                    initial=fr.Prior(np.zeros(3), np.eye(3)))
+    rw = fr.UavNode(fr.NodeConfig(), initial=fr.Prior(np.zeros(3), np.eye(3)))
+    errs_cv, errs_rw = [], []
+    for t in range(1, 61):
+        truth = v * t
+        fix = fr.Prior(truth + rng.normal(0, 1.0, 3), np.eye(3))
+        errs_cv.append(np.linalg.norm(cv.step(fix, [], now=float(t)).state.position - truth))
+        errs_rw.append(np.linalg.norm(rw.step(fix, [], now=float(t)).state.position - truth))
+    est = cv.velocity
+    sd = np.sqrt(np.diag(est.covariance))
+    assert np.all(sd < 0.15) and np.all(np.abs(est.velocity - v) < 3.0 * sd)
+    assert np.mean(errs_cv[20:]) < np.mean(errs_rw[20:])
+    assert rw.velocity is None
+
+
+def test_conditioning_on_a_position_posterior_is_the_joint_kalman_update():
+    # independent second path: a linear position measurement applied to (p, v) at once must
+    # equal the 3-D update of the position marginal followed by condition_on_position
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        a = rng.normal(size=(6, 6))
+        p6 = a @ a.T + 0.1 * np.eye(6)
+        x = rng.normal(size=6)
+        b = rng.normal(size=(3, 3))
+        r = b @ b.T + 0.1 * np.eye(3)
+        z = rng.normal(size=3)
+        want_x, want_p = fr.motion.update(x, p6, z, r, "position")
+        pos, cov = fr.fuse_with_prediction(x[:3], p6[:3, :3], z, r)
+        got_x, got_p = fr.motion.condition_on_position(x, p6, pos, cov)
+        np.testing.assert_allclose(got_x, want_x, atol=1e-9)
+        np.testing.assert_allclose(got_p, want_p, atol=1e-9)
+    # the prediction by hand, dt = 2 s, sigma_a = 0.5 m/s^2, from x = (1, 2, 3, 1, 0, -1)
+    x, p6 = fr.motion.initial_motion([1.0, 2.0, 3.0], np.eye(3), 1.0)
+    x[3:] = [1.0, 0.0, -1.0]
+    xp, pp = fr.motion.predict(x, p6, 2.0, 0.5)
+    np.testing.assert_allclose(xp, [3.0, 2.0, 1.0, 1.0, 0.0, -1.0])
+    # P_pp = 1 + 4 + 0.25 * 4, P_pv = 2 + 0.25 * 4, P_vv = 1 + 0.25 * 4
+    np.testing.assert_allclose(np.diag(pp), [6.0, 6.0, 6.0, 2.0, 2.0, 2.0])
+    np.testing.assert_allclose(np.diag(pp[:3, 3:]), [3.0, 3.0, 3.0])
+
+
+def test_constant_velocity_needs_the_motion_rules():
+    with pytest.raises(fr.FgRefineError, match="constant_velocity"):
+        fr.NodeConfig(motion_model="constant_velocity", fuse_previous=False)
+    with pytest.raises(fr.FgRefineError, match="constant_velocity"):
+        fr.NodeConfig(motion_model="constant_velocity", no_neighbour_rule="fix_or_previous")
+    with pytest.raises(fr.FgRefineError, match="motion_model"):
+        fr.NodeConfig(motion_model="ballistic")
+    with pytest.raises(fr.FgRefineError, match="accel_sigma_mps2"):
+        fr.NodeConfig(accel_sigma_mps2=0.0)

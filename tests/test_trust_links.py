@@ -158,6 +158,43 @@ def test_nis_rule_by_hand_and_recovery():
     assert out.nis[2] == pytest.approx(4.0, rel=1e-6) and not out.flagged
 
 
+def test_mean_test_by_hand_catches_a_steady_range_bias():
+    # reference at the origin with 2 I, neighbour at (10, 0, 0) with 2 I, range sigma 1 m:
+    # scale^2 = 1 + 2 + 2 = 5; b = (12 - 4) / (2 * 10) = 0.4 m
+    cfg = fr.TrustConfig(nis_eta=0.5, nis_limit=3.0, mean_limit=1.0)
+    tracker = fr.TrustTracker(cfg)
+    nb_cov, ref_cov = 2.0 * np.eye(3), 2.0 * np.eye(3)
+    link = fr.Neighbour(1, [10.0, 0.0, 0.0], 12.0, 1.0, covariance=nb_cov)
+    out = tracker.update([0.0, 0.0, 0.0], [link], reference_covariance=ref_cov)
+    e = (12.0 - 10.0 + 0.4) / math.sqrt(5.0)
+    assert out.mean[1] == pytest.approx(0.5 * e, rel=1e-12)
+    # eps^2 = 0.8: nbar = 0.9 stays far below its limit, but mbar = (1 - 0.5^k) e after k
+    # checks passes 1 at k = 4 (e = 1.073: 0.9375 e = 1.006)
+    assert out.nis[1] == pytest.approx(0.5 + 0.5 * 0.8, rel=1e-12)
+    flags = [bool(out.flagged)]
+    for _ in range(4):
+        out = tracker.update([0.0, 0.0, 0.0], [link], reference_covariance=ref_cov)
+        flags.append(bool(out.flagged))
+    assert flags == [False, False, False, True, True]
+    assert out.mean[1] == pytest.approx((1 - 0.5**5) * e, rel=1e-12) and out.nis[1] < 1.0
+    # the same range without the test: never flagged
+    calm = fr.TrustTracker(cfg.replace(mean_limit=math.inf))
+    for _ in range(10):
+        out = calm.update([0.0, 0.0, 0.0], [link], reference_covariance=ref_cov)
+    assert not out.flagged and out.mean == {}
+    # an unbiased neighbour's mean stays at 0 once b is counted: the expected distance between
+    # two noisy points 10 m apart, by simulation, exceeds 10 by b (second path to b)
+    rng = np.random.default_rng(2)
+    d = np.linalg.norm(np.array([10.0, 0, 0]) + rng.normal(0, 2.0, (200_000, 3)), axis=1)
+    assert d.mean() - 10.0 == pytest.approx(0.4, abs=0.03)
+    with pytest.raises(fr.FgRefineError, match="mean_limit"):
+        fr.TrustConfig(mean_limit=0.0)
+    # on the range scale: b = 0 and e = (12 - 10) / 1 = 2, so mbar = 1 after one check
+    plain = fr.TrustTracker(cfg.replace(residual_scale="range"))
+    out = plain.update([0.0, 0.0, 0.0], [link], reference_covariance=ref_cov)
+    assert out.mean[1] == pytest.approx(1.0, rel=1e-12)
+
+
 def test_score_rule_reports_no_nis():
     out = fr.TrustTracker(fr.TrustConfig.paper()).update(
         [0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 13.0)])
