@@ -15,7 +15,7 @@ from . import _validation as v
 from .errors import FgRefineError
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
-           "FLAG_RULES", "MOTION_MODELS", "RefineConfig", "TrustConfig", "NodeConfig"]
+           "FLAG_RULES", "FUSIONS", "MOTION_MODELS", "RefineConfig", "TrustConfig", "NodeConfig"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851,
@@ -37,6 +37,12 @@ COST_RTOL = 1e-12
 #: solved jointly by GTSAM's GaussNewtonOptimizer with the own position's marginal from
 #: gtsam.Marginals (GTSAM path only; ``inflate`` is its first-order equivalent).
 NEIGHBOUR_UNCERTAINTY = ("exact", "inflate", "variables")
+
+#: How the prior and the range information combine (RefineConfig.fusion): ``independent``
+#: (published) adds them; ``covariance_intersection`` takes w Lambda_p + (1 - w) Lambda_r with
+#: the w that minimises the determinant of the covariance (fg_refine.ci), consistent whatever
+#: their correlation.
+FUSIONS = ("independent", "covariance_intersection")
 
 #: How Algorithm 3 normalises a range residual (TrustConfig.residual_scale). ``range``
 #: (published): eps = |r| / sigma_d. ``full``: eps = |r| / sqrt(sigma_d^2 + u^T (Sigma_j +
@@ -128,6 +134,7 @@ class RefineConfig(_Validated):
     line_search: bool = True
     neighbour_uncertainty: str = "inflate"
     unreported_variance_m2: float = 0.0
+    fusion: str = "independent"
 
     def __post_init__(self) -> None:
         v.integer("RefineConfig.max_iterations", self.max_iterations, low=1)
@@ -152,6 +159,13 @@ class RefineConfig(_Validated):
             if not isinstance(getattr(self, name), bool):
                 raise FgRefineError(
                     f"RefineConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        v.choice("RefineConfig.fusion", self.fusion, FUSIONS)
+        if self.fusion == "covariance_intersection" and (
+                self.covariance_rule != "marginal" or self.damping != 0.0
+                or self.neighbour_uncertainty == "variables" or self.kernel == "gnc"):
+            raise FgRefineError("RefineConfig.fusion='covariance_intersection' needs "
+                                "covariance_rule='marginal', damping=0, and neither "
+                                "neighbour_uncertainty='variables' nor kernel='gnc'")
 
     @property
     def kernel_threshold(self) -> float | None:
@@ -166,7 +180,8 @@ class RefineConfig(_Validated):
         covariance (H + 1e-3 I)^-1, prior (Sigma~ + 1e-6 I)^-1, plain least squares."""
         return cls(max_iterations=6, step_tolerance_m=1e-4, damping=1e-3, prior_jitter_m2=1e-6,
                    kernel="none", covariance_rule="damped", keep_best=False, line_search=False,
-                   neighbour_uncertainty="exact", unreported_variance_m2=0.0)
+                   neighbour_uncertainty="exact", unreported_variance_m2=0.0,
+                   fusion="independent")
 
 
 @dataclass(frozen=True)

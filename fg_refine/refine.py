@@ -106,4 +106,21 @@ def refine_uav(
         return solve_joint(prior, active, config)
     from .graph import solve  # GTSAM is loaded on first use: batch-only workers start faster
 
-    return solve(prior, active, config)
+    first = solve(prior, active, config)
+    if config.fusion == "independent":
+        return first
+    # covariance intersection (fg_refine.ci): w from the first solve, then the scaled graph
+    from .ci import intersection_weight, range_information
+
+    prior_info = np.linalg.inv(prior.covariance + config.prior_jitter_m2 * np.eye(3))
+    w = float(intersection_weight(prior_info, range_information(prior_info, first.covariance)))
+    scaled = [nb.with_weight(nb.weight * (1.0 - w)) for nb in active]
+    scaled = [nb for nb in scaled if nb.weight > 0.0]
+    if not scaled:
+        return RefinedState(prior.position, prior.covariance, first.iterations,
+                            first.converged, (), 0.0)
+    second = solve(Prior(prior.position, prior.covariance / w, prior.low_confidence), scaled,
+                   config)
+    return RefinedState(second.position, second.covariance,
+                        first.iterations + second.iterations,
+                        first.converged and second.converged, second.used, second.cost)

@@ -89,6 +89,8 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
         refine = refine.replace(kernel=rf.kernel)
     if rf.neighbour_uncertainty:
         refine = refine.replace(neighbour_uncertainty=rf.neighbour_uncertainty)
+    if rf.fusion:
+        refine = refine.replace(fusion=rf.fusion)
     if rf.unreported_variance_m2 >= 0:
         refine = refine.replace(unreported_variance_m2=float(rf.unreported_variance_m2))
     links = scenario.links

@@ -230,7 +230,8 @@ class Refine:
     when given, override the preset's value of the same fg_refine option (empty strings and -1
     leave the preset's):
 
-    - RefineConfig: ``kernel``, ``neighbour_uncertainty``, ``unreported_variance_m2``;
+    - RefineConfig: ``kernel``, ``neighbour_uncertainty``, ``unreported_variance_m2``,
+      ``fusion`` ("independent" or "covariance_intersection");
     - TrustConfig: ``residual_scale``, ``trust_flag_rule`` (flag_rule), ``trust_lambda`` (lam),
       ``trust_eta`` (eta), ``trust_initial`` (initial), ``trust_nis_eta``, ``trust_nis_limit``,
       ``trust_mean_limit`` (mean_limit; inf for off);
@@ -266,10 +267,12 @@ class Refine:
     accel_sigma_mps2: float = -1.0
     gamma_boot: float = -1.0
     trust_mean_limit: float = -1.0
+    fusion: str = ""
 
     def __post_init__(self) -> None:
         from fg_refine.config import (
             FLAG_RULES,
+            FUSIONS,
             KERNELS,
             MOTION_MODELS,
             NEIGHBOUR_UNCERTAINTY,
@@ -303,6 +306,7 @@ class Refine:
                              ("fuse_previous", ("true", "false")),
                              ("trust_reference", ("fix", "prior")),
                              ("motion_model", MOTION_MODELS),
+                             ("fusion", FUSIONS),
                              ("loss_prior", ("scale", "motion"))):
             value = getattr(self, key)
             _check(value == "" or value in options, f"refine.{key}", value,

@@ -384,3 +384,81 @@ def test_gnc_needs_gtsam_and_the_marginal_rule():
     with pytest.raises(fr.FgRefineError, match="kernel='gnc' is solved by GTSAM only"):
         refine_batch([prior], [[fr.Neighbour(1, [5.0, 0, 0], 5.0, 0.5)]],
                      fr.RefineConfig(kernel="gnc"))
+
+
+def test_intersection_weight_by_hand_and_by_grid():
+    from fg_refine.ci import MIN_WEIGHT, intersection_weight
+
+    # log det = log(3w + 1) + 2 log(4 - 3w): its derivative 3/(3w+1) - 6/(4-3w) is 0 at w = 2/9
+    a, b = np.diag([4.0, 1.0, 1.0]), np.diag([1.0, 4.0, 4.0])
+    assert intersection_weight(a, b) == pytest.approx(2.0 / 9.0, abs=1e-12)
+    # the prior says more in every direction: the ranges get no weight; the other way round
+    assert intersection_weight(4.0 * np.eye(3), np.eye(3)) == 1.0
+    assert intersection_weight(np.eye(3), 4.0 * np.eye(3)) == pytest.approx(MIN_WEIGHT, rel=1e-3)
+    # random pairs against a fine grid of log det (second path), batched in one call
+    rng = np.random.default_rng(21)
+    m = rng.normal(size=(40, 2, 3, 3))
+    infos = np.einsum("bkij,bklj->bkil", m, m) + 0.05 * np.eye(3)
+    w = intersection_weight(infos[:, 0], infos[:, 1])
+    grid = np.linspace(MIN_WEIGHT, 1.0, 20001)
+    for k in range(40):
+        j = grid[:, None, None] * infos[k, 0] + (1 - grid)[:, None, None] * infos[k, 1]
+        best = grid[np.argmax(np.linalg.slogdet(j)[1])]
+        assert w[k] == pytest.approx(best, abs=1e-4)
+
+
+def test_covariance_intersection_is_consistent_for_any_correlation():
+    # two estimates of one position whose errors are correlated (unknown to the fusion): the
+    # intersection's covariance bounds the true covariance of its fused error; adding the two
+    # informations as if independent does not
+    from fg_refine.ci import intersection_weight
+
+    rng = np.random.default_rng(9)
+    overconfident = 0
+    for _ in range(200):
+        g = rng.normal(size=(6, 6))
+        joint = g @ g.T + 0.1 * np.eye(6)       # joint covariance of (e_a, e_b)
+        pa, pb = joint[:3, :3], joint[3:, 3:]
+        a, b = np.linalg.inv(pa), np.linalg.inv(pb)
+        w = float(intersection_weight(a, b))
+        info = w * a + (1 - w) * b
+        gain = np.linalg.solve(info, np.hstack([w * a, (1 - w) * b]))    # fused = gain e
+        true = gain @ joint @ gain.T
+        assert np.linalg.eigvalsh(np.linalg.inv(info) - true).min() > -1e-9
+        naive = np.linalg.solve(a + b, np.hstack([a, b]))
+        overconfident += np.linalg.eigvalsh(np.linalg.inv(a + b)
+                                            - naive @ joint @ naive.T).min() < -1e-9
+    assert overconfident > 100
+
+
+def test_covariance_intersection_backends_agree_and_it_is_refused_where_undefined():
+    rng = np.random.default_rng(13)
+    cfg = fr.RefineConfig(fusion="covariance_intersection", neighbour_uncertainty="inflate",
+                          unreported_variance_m2=4.0)
+    priors, lists = [], []
+    for _ in range(60):
+        truth = rng.uniform(0, 30, 3)
+        s = rng.uniform(0.5, 6.0)
+        priors.append(fr.Prior(truth + rng.normal(0, s, 3), s * s * np.eye(3)))
+        nbs = []
+        for j in range(int(rng.integers(0, 5))):
+            p = truth + rng.normal(0, 10, 3)
+            cov = np.eye(3) * rng.uniform(0.1, 4) if rng.random() < 0.7 else None
+            nbs.append(fr.Neighbour(j, p, float(np.linalg.norm(p - truth)) + rng.normal(0, .3),
+                                    0.3, float(rng.uniform(0.2, 1)), covariance=cov))
+        lists.append(nbs)
+    got = fr.refine_batch(priors, lists, cfg)
+    for prior, nbs, b in zip(priors, lists, got, strict=True):
+        a = fr.refine_uav(prior, nbs, cfg)
+        np.testing.assert_allclose(b.position, a.position, atol=1e-7)
+        np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-6, atol=1e-10)
+        assert b.used == a.used
+        plain = fr.refine_uav(prior, nbs, cfg.replace(fusion="independent"))
+        # never more confident than the independent fusion
+        assert np.trace(a.covariance) >= np.trace(plain.covariance) - 1e-9
+    for bad in (dict(covariance_rule="damped"), dict(damping=1e-3), dict(kernel="gnc"),
+                dict(neighbour_uncertainty="variables")):
+        with pytest.raises(fr.FgRefineError, match="covariance_intersection"):
+            fr.RefineConfig(fusion="covariance_intersection", **bad)
+    with pytest.raises(fr.FgRefineError, match="fusion"):
+        fr.RefineConfig(fusion="average")
