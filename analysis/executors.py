@@ -4,14 +4,13 @@ Work is cut into chunks of consecutive runs with a fixed size, independent of th
 of the number of workers; each chunk is computed by one pure function of (scenario, seeds,
 offset, backend, reducer), so every executor produces the same numbers, and results are put
 back in run order whatever order chunks finish in. Workers receive seeds and plain
-configuration (the scenario as a dict), never GTSAM objects. Chunks that finish are persisted
+configuration (the scenario as a dict), never GTSAM objects, and run ``analysis.chunks`` alone
+(no pandas); their columns become tables here. Chunks that finish are persisted
 by a :class:`ChunkStore` when one is given, so an interrupted sweep resumes where it stopped.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import multiprocessing
 import os
@@ -20,14 +19,13 @@ import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
 import sim
 
-from . import metrics as m
+from .chunks import REDUCERS, Task, as_frame, compute
 from .io import atomic_write
 
 __all__ = ["Task", "EXECUTORS", "REDUCERS", "ExecutorError", "ChunkStore", "Runner",
@@ -41,65 +39,6 @@ DEFAULT_CHUNK_RUNS = 100
 
 class ExecutorError(sim.ScenarioError):
     """The executor cannot run (a missing optional dependency, an unreachable scheduler)."""
-
-
-def _ensemble_reduce(rows: pd.DataFrame) -> pd.DataFrame:
-    return m.honest_epoch_means(rows)
-
-
-def _cohort_reduce(rows: pd.DataFrame) -> pd.DataFrame:
-    return m.cohort_epoch_means(rows)
-
-
-def _final_reduce(rows: pd.DataFrame) -> pd.DataFrame:
-    final = m.final_epoch_errors(rows)
-    return pd.DataFrame({"run": final.index.to_numpy(), "final_err": final.to_numpy()})
-
-
-def _rows(rows: pd.DataFrame) -> pd.DataFrame:
-    return rows
-
-
-#: Per-chunk reductions of the tidy rows, by name (names travel to workers, functions do not).
-REDUCERS: dict[str, Callable[[pd.DataFrame], pd.DataFrame]] = {
-    "ensemble": _ensemble_reduce,
-    "cohort": _cohort_reduce,
-    "final": _final_reduce,
-    "rows": _rows,
-}
-
-
-@dataclass(frozen=True)
-class Task:
-    """One chunk: ``seeds`` of ``scenario`` (a Scenario dict) as runs offset, offset + 1, ...,
-    reduced by ``reducer``; ``tag`` names the arm or point it belongs to."""
-
-    tag: str
-    scenario: dict
-    seeds: tuple[int, ...]
-    offset: int
-    backend: str
-    reducer: str
-
-    def key(self) -> str:
-        """A stable digest of everything that determines this chunk's result."""
-        text = json.dumps([self.tag, self.scenario, self.seeds, self.offset, self.backend,
-                           self.reducer], sort_keys=True, default=repr)
-        return hashlib.sha256(text.encode()).hexdigest()[:20]
-
-
-def compute(task: Task) -> pd.DataFrame:
-    """Run one chunk (the function every executor calls)."""
-    scenario = sim.Scenario.from_dict(task.scenario)
-    cramer_rao = task.reducer == "rows"  # the reduced tables never read the bound columns
-    if task.backend == "batch":
-        rows = sim.run_many_lockstep(scenario, list(task.seeds), run_offset=task.offset,
-                                     cramer_rao=cramer_rao)
-    else:
-        rows = pd.concat([sim.run(scenario, s, run_index=task.offset + k, backend="gtsam",
-                                  cramer_rao=cramer_rao)
-                          for k, s in enumerate(task.seeds)], ignore_index=True)
-    return REDUCERS[task.reducer](rows)
 
 
 def make_tasks(tag: str, scenario: sim.Scenario, seeds: Sequence[int], backend: str,
@@ -240,7 +179,7 @@ class Runner:
 
         if self.executor == "serial" or not pending:
             for k in pending:
-                finish(k, compute(tasks[k]))
+                finish(k, as_frame(tasks[k], compute(tasks[k])))
         elif self.executor == "process":
             self._run_process(tasks, pending, finish)
         else:
@@ -248,13 +187,14 @@ class Runner:
             futures = self._client.map(compute, [tasks[k] for k in pending], pure=False)
             index = {f.key: k for f, k in zip(futures, pending, strict=True)}
             for fut in as_completed(futures):
-                finish(index[fut.key], fut.result())
+                k = index[fut.key]
+                finish(k, as_frame(tasks[k], fut.result()))
         return results  # type: ignore[return-value]
 
     def _run_process(self, tasks, pending, finish) -> None:
         """``jobs`` processes share the chunks: this one and jobs - 1 spawned workers. The
         calling process computes too, so the work starts at once while the workers are still
-        starting (spawning and importing numpy and pandas takes about half a second).
+        starting (spawning and importing numpy and the simulator takes about 0.15 s).
 
         Each worker is fed by a thread of this process that hands it one chunk at a time and
         takes the next from the shared queue as soon as the result is back, so no chunk waits in
@@ -283,7 +223,7 @@ class Runner:
                 while (k := take()) is not None:
                     result = self._pool.submit(compute, tasks[k]).result()
                     with lock:
-                        finish(k, result)
+                        finish(k, as_frame(tasks[k], result))
             except BaseException as exc:  # re-raised in the calling thread below
                 with lock:
                     errors.append(exc)
@@ -293,7 +233,7 @@ class Runner:
             t.start()
         try:
             while (k := take()) is not None:
-                result = compute(tasks[k])
+                result = as_frame(tasks[k], compute(tasks[k]))
                 with lock:
                     finish(k, result)
         except BaseException:

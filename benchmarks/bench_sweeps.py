@@ -22,6 +22,7 @@ import sys
 import time
 
 import analysis as an
+import analysis.experiments  # noqa: F401  (analysis loads it lazily: not inside a timing)
 from analysis.executors import Runner
 
 
@@ -54,6 +55,7 @@ def bench_reproduce(repeats: int) -> None:
 _PARALLEL_CHILD = """
 import json, sys, time
 import analysis as an
+import analysis.experiments  # loaded lazily by analysis: import it before the clock starts
 from analysis.executors import Runner
 if __name__ == "__main__":
     executor, runs, backend = sys.argv[1], int(sys.argv[2]), sys.argv[3]
@@ -91,7 +93,12 @@ def bench_parallel(runs: int, repeats: int, backend: str) -> None:
         print(f"  {state}:")
         for executor, xs in table.items():
             label = executor if executor == "serial" else f"{executor}, 2 workers"
-            print(f"    {label:18s}: {_fmt(xs)}  speed-up {base / statistics.median(xs):.2f}x")
+            line = f"    {label:18s}: {_fmt(xs)}  speed-up {base / statistics.median(xs):.2f}x"
+            if executor != "serial":  # serial and this executor measured back to back
+                paired = sorted(a / b for a, b in zip(table["serial"], xs, strict=True))
+                line += (f" (paired per repeat: median {statistics.median(paired):.2f}x, "
+                         f"{paired[0]:.2f}-{paired[-1]:.2f}x)")
+            print(line)
 
 
 _CHILD = """

@@ -2,7 +2,7 @@
 ranging, adversaries, message exchange) and the run loop that yields tidy tables."""
 
 from .adversary import ATTACK_MODELS, Spoofing, make_attack
-from .run import BACKENDS, COLUMNS, node_config, run, run_many_lockstep
+from .run import BACKENDS, COLUMNS, frame_of, node_config, run, run_many_arrays, run_many_lockstep
 from .scenario import (
     ATTACKS,
     PRESETS,
@@ -38,6 +38,8 @@ __all__ = [
     "World",
     "node_config",
     "run",
+    "run_many_arrays",
     "run_many_lockstep",
+    "frame_of",
     "streams",
 ]

@@ -15,9 +15,9 @@ Two estimator backends give the same tables: ``gtsam`` steps one ``fg_refine.Uav
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 import fg_refine as fr
 from fg_refine.swarm import MODE_CODES, Candidates, SwarmNodes
@@ -26,7 +26,11 @@ from .adversary import make_attack
 from .scenario import Scenario
 from .world import DENSE_DISCOVERY_MAX, RunDraws, links_within, range_sigma, reflect
 
-__all__ = ["run", "run_many_lockstep", "COLUMNS", "BACKENDS", "node_config"]
+if TYPE_CHECKING:  # pandas is imported where a frame is made: pool workers start without it
+    import pandas as pd
+
+__all__ = ["run", "run_many_lockstep", "run_many_arrays", "frame_of", "COLUMNS", "BACKENDS",
+           "node_config"]
 
 #: Estimator backends of the run loop.
 BACKENDS = ("gtsam", "batch")
@@ -231,6 +235,31 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
                       cramer_rao: bool = True, world=None) -> pd.DataFrame:
     """Simulate ``len(seeds)`` runs of one scenario stepped together; run r uses ``seeds[r]``
     and gets run index ``run_offset + r``. The rows equal those of ``run`` for each seed.
+    (``frame_of`` of :func:`run_many_arrays`, which takes the same arguments.)
+    """
+    return frame_of(run_many_arrays(scenario, seeds, run_offset, messages, backend, cramer_rao,
+                                    world))
+
+
+def frame_of(arrays: dict[str, np.ndarray]) -> pd.DataFrame:
+    """The tidy rows (``COLUMNS``, run-major, then epoch, then UAV) of ``run_many_arrays``."""
+    import pandas as pd
+
+    frame = pd.DataFrame({name: arrays[name].reshape(-1) for name in COLUMNS})
+    for name in ("run", "seed", "epoch", "uav"):
+        frame[name] = frame[name].astype(np.int64)
+    for name in ("honest", "cold", "cohort", "fix_available"):
+        frame[name] = frame[name].astype(bool)
+    frame["mode"] = _MODE_NAMES[arrays["mode"].reshape(-1)].astype(str)
+    return frame
+
+
+def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 0,
+                    messages: list | None = None, backend: str = "batch",
+                    cramer_rao: bool = True, world=None) -> dict[str, np.ndarray]:
+    """:func:`run_many_lockstep` before it becomes a table: one (R, T, N) array per name of
+    ``COLUMNS`` (R runs, T epochs, N UAVs; float, NaN where a value does not exist, ``mode`` int8
+    codes of MODE_CODES with 3 for malicious UAVs).
 
     ``world``: a recorded world (``sim.realdata.RecordedWorld``) instead of the simulated
     motion and ranging: its ``truth`` (T, N, 3) m is every run's truth and ``ranges(t)`` gives
@@ -500,11 +529,4 @@ def run_many_lockstep(scenario: Scenario, seeds: Sequence[int], run_offset: int 
             o["crlb_trace_m2"][:] = np.where(h, crlb.reshape(r_count, n), np.nan)
             o["crlb_nbunc_trace_m2"][:] = np.where(h, crlb_unc.reshape(r_count, n), np.nan)
         broadcast_pos, broadcast_cov = new_pos, new_cov
-
-    frame = pd.DataFrame({name: out[name].reshape(-1) for name in COLUMNS})
-    for name in ("run", "seed", "epoch", "uav"):
-        frame[name] = frame[name].astype(np.int64)
-    for name in ("honest", "cold", "cohort", "fix_available"):
-        frame[name] = frame[name].astype(bool)
-    frame["mode"] = _MODE_NAMES[out["mode"].reshape(-1)].astype(str)
-    return frame
+    return out

@@ -133,3 +133,38 @@ def test_scheduler_without_dask_executor_is_a_usage_error(tmp_path):
     rc, _, err = run_cli("ensemble", "--runs", "2", "--scheduler", "tcp://127.0.0.1:1",
                          "--out", str(tmp_path))
     assert rc == 2 and err.strip() == "fg-refine: --scheduler needs --executor dask"
+
+
+def test_a_worker_imports_neither_pandas_nor_the_cli():
+    # what a spawned worker imports to run a chunk: analysis.chunks and, through it, sim
+    code = ("import sys, analysis.chunks, analysis.cli; "
+            "bad = [m for m in ('pandas', 'matplotlib', 'analysis.experiments', 'gtsam') "
+            "if m in sys.modules]; print(bad)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("reducer", ["ensemble", "cohort", "final", "rows"])
+def test_chunk_tables_equal_the_reductions_of_the_rows(reducer):
+    # second path: the tidy rows of the same seeds, reduced by analysis.metrics directly
+    from analysis import chunks
+    from analysis import metrics as m
+
+    base = sim.Scenario.paper()
+    scenario = an.cold_start_scenario(base) if reducer == "cohort" else base
+    [task] = make_tasks("t", scenario, [11, 12, 13], "batch", reducer)
+    got = chunks.as_frame(task, chunks.compute(task))
+    rows = sim.run_many_lockstep(scenario, [11, 12, 13], cramer_rao=reducer == "rows")
+    if reducer == "ensemble":
+        want = m.honest_epoch_means(rows)
+    elif reducer == "cohort":
+        want = m.cohort_epoch_means(rows)
+    elif reducer == "final":
+        final = m.final_epoch_errors(rows)
+        want = pd.DataFrame({"run": final.index.to_numpy(), "final_err": final.to_numpy()})
+    else:
+        want = rows
+    pd.testing.assert_frame_equal(got, want, check_exact=True)
+    with pytest.raises(sim.ScenarioError, match="reducer"):
+        chunks.compute(chunks.Task("t", scenario.to_dict(), (1,), 0, "batch", "median"))

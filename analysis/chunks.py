@@ -1,0 +1,105 @@
+"""One chunk of runs, computed where the work is: the only module a pool worker needs.
+
+A chunk is a :class:`Task` (plain data: the scenario as a dict, seeds, run offset, backend and
+the name of a reduction). :func:`compute` simulates it with ``sim.run_many_arrays`` and returns
+the (runs, epochs, UAVs) arrays of the columns its reduction reads; the calling process makes
+the reduced table of them (:func:`as_frame`, with ``analysis.metrics``). A worker imports
+neither pandas nor this package's other modules, so a spawned one starts in about 0.15 s
+instead of half a second.
+
+The reductions, per run r and epoch t (means over UAVs, NaN entries left out):
+
+- ``ensemble``: local_err over honest UAVs with a fix, refined_err over honest UAVs;
+- ``cohort``: baseline_err and refined_err over the cold-start cohort (runs without one drop out);
+- ``final``: final_err, refined_err over honest UAVs at the last epoch;
+- ``rows``: no reduction, every tidy row (``sim.COLUMNS``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+import sim
+
+__all__ = ["Task", "REDUCERS", "compute", "as_frame"]
+
+#: The reductions a task can name (module docstring).
+REDUCERS = ("ensemble", "cohort", "final", "rows")
+
+#: Part of every chunk's key: bump it when what a chunk holds changes, so that ``--resume``
+#: never mixes chunks of two formats.
+FORMAT = 2
+
+
+@dataclass(frozen=True)
+class Task:
+    """One chunk: ``seeds`` of ``scenario`` (a Scenario dict) as runs offset, offset + 1, ...,
+    reduced by ``reducer``; ``tag`` names the arm or point it belongs to."""
+
+    tag: str
+    scenario: dict
+    seeds: tuple[int, ...]
+    offset: int
+    backend: str
+    reducer: str
+
+    def key(self) -> str:
+        """A stable digest of everything that determines this chunk's result."""
+        text = json.dumps([FORMAT, self.tag, self.scenario, self.seeds, self.offset,
+                           self.backend, self.reducer], sort_keys=True, default=repr)
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+#: The columns each reduction reads (``rows`` reads all of ``sim.COLUMNS``).
+NEEDS = {
+    "ensemble": ("run", "epoch", "honest", "local_err", "refined_err"),
+    "cohort": ("run", "epoch", "cohort", "baseline_err", "refined_err"),
+    "final": ("run", "epoch", "honest", "refined_err"),
+}
+
+
+def compute(task: Task) -> dict:
+    """Run one chunk (the function every executor calls); columns, not yet a table."""
+    scenario = sim.Scenario.from_dict(task.scenario)
+    cramer_rao = task.reducer == "rows"  # the reduced tables never read the bound columns
+    if task.backend == "batch":
+        out = sim.run_many_arrays(scenario, list(task.seeds), run_offset=task.offset,
+                                  cramer_rao=cramer_rao)
+    else:  # one UavNode graph per UAV and epoch, a run at a time
+        parts = [sim.run_many_arrays(scenario, [s], run_offset=task.offset + k,
+                                     backend="gtsam", cramer_rao=cramer_rao)
+                 for k, s in enumerate(task.seeds)]
+        out = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+    if task.reducer == "rows":
+        return out
+    if task.reducer not in NEEDS:
+        raise sim.ScenarioError(
+            f"reducer must be one of {', '.join(REDUCERS)}, got {task.reducer!r}")
+    return {name: out[name] for name in NEEDS[task.reducer]}
+
+
+def as_frame(task: Task, columns: dict):
+    """The reduced table of a chunk's :func:`compute` result, made in the calling process
+    (pandas and ``analysis.metrics`` are imported here, never in a worker)."""
+    if task.reducer == "rows":
+        return sim.frame_of(columns)
+    import pandas as pd
+
+    from . import metrics as m
+
+    rows = pd.DataFrame({name: a.reshape(-1) for name, a in columns.items()})
+    for name in ("run", "epoch"):
+        rows[name] = rows[name].astype(np.int64)
+    for name in ("honest", "cohort"):
+        if name in rows:
+            rows[name] = rows[name].astype(bool)
+    if task.reducer == "ensemble":
+        return m.honest_epoch_means(rows)
+    if task.reducer == "cohort":
+        return m.cohort_epoch_means(rows)
+    final = m.final_epoch_errors(rows)
+    return pd.DataFrame({"run": final.index.to_numpy(), "final_err": final.to_numpy()})

@@ -1,0 +1,412 @@
+"""The ``fg-refine`` command: a thin layer over the analysis library.
+
+Each subcommand parses its arguments, calls the library function a notebook would call, and
+writes CSV tables and figures into ``--out``. Bad arguments, a bad config file or an unwritable
+output directory print one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+import pandas as pd
+
+import sim
+from fg_refine import FgRefineError
+
+from . import experiments as ex
+from .executors import DEFAULT_CHUNK_RUNS, EXECUTORS, Runner
+from .io import OutputError, prepare_out_dir, save_figure, write_csv
+from .progress import ProgressBar
+from .reproduce import paper_comparison, spread_table
+
+
+class _Figures:
+    """``analysis.figures``, imported on first use: matplotlib adds about a third of a second
+    to the start of a command that draws nothing."""
+
+    def __getattr__(self, name: str):
+        from . import figures
+
+        return getattr(figures, name)
+
+
+fg = _Figures()
+
+__all__ = ["main", "build_parser"]
+
+#: The seed of the paper's representative run (Fig. 2).
+PAPER_SNAPSHOT_SEED = 570687052
+
+
+class UsageError(Exception):
+    """Bad command-line input: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _fractions(text: str) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated fractions like 0,0.1,0.2, got {text!r}") from None
+    if not values or any(not 0.0 <= v <= 1.0 for v in values):
+        raise argparse.ArgumentTypeError(f"fractions must lie in [0, 1], got {text!r}")
+    return values
+
+
+def _int_at_least(low: int, what: str):
+    """An argparse type: an integer >= low, with a message naming ``what`` is expected."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < low:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return value
+
+    return parse
+
+
+_positive_int = _int_at_least(1, "a positive integer")
+_seed = _int_at_least(0, "a non-negative integer")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="fg-refine", description="Cooperative 3D position refinement for UAV "
+                     "swarms: simulate, run the paper's experiments, write tables and figures.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    common = _Parser(add_help=False)
+    common.add_argument("--preset", choices=sim.PRESETS,
+                        help="refinement preset (default: the config's, else paper)")
+    common.add_argument("--config", type=Path, metavar="FILE",
+                        help="scenario TOML; keys left out take the published values")
+    common.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                        help="output directory, created if missing (default: results)")
+    common.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+                        help="figure format (default: png)")
+    common.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    many = _Parser(add_help=False)
+    many.add_argument("--runs", type=_positive_int, default=100, help="runs (default 100)")
+    many.add_argument("--seed", type=_seed, default=0, help="master seed (default 0)")
+    many.add_argument("--backend", choices=sim.BACKENDS, default="batch",
+                      help="estimator: batch (vectorised, default) or gtsam (one graph per UAV)")
+    many.add_argument("--executor", choices=EXECUTORS, default="serial",
+                      help="serial (default), process (local pool) or dask")
+    many.add_argument("--jobs", type=_positive_int, default=None,
+                      help="workers for process/dask (default: the number of CPUs)")
+    many.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                      help="Dask scheduler address (default: start a LocalCluster)")
+    many.add_argument("--chunk-runs", type=_positive_int, default=DEFAULT_CHUNK_RUNS,
+                      help=f"runs per chunk of work (default {DEFAULT_CHUNK_RUNS})")
+    many.add_argument("--resume", action="store_true",
+                      help="reuse the finished chunks in --out/.chunks instead of starting afresh")
+
+    p = sub.add_parser("run", parents=[common], help="one run: epochs.csv and the snapshot figure")
+    p.add_argument("--seed", type=_seed, default=PAPER_SNAPSHOT_SEED,
+                   help=f"seed (default {PAPER_SNAPSHOT_SEED}, the paper's Fig. 2 run)")
+    p.add_argument("--epoch", type=int, default=None, help="snapshot epoch (default: the last)")
+    p.set_defaults(handler=cmd_run)
+
+    p = sub.add_parser("ensemble", parents=[common, many], help="experiment 1 (paper Fig. 3)")
+    p.set_defaults(handler=cmd_ensemble)
+    p = sub.add_parser("cold-start", parents=[common, many], help="experiment 2: cold-start cohort")
+    p.set_defaults(handler=cmd_cold_start)
+    p = sub.add_parser("malicious", parents=[common, many], help="experiment 3 (paper Fig. 4)")
+    p.add_argument("--fractions", type=_fractions, default=list(ex.DEFAULT_FRACTIONS),
+                   help="malicious fractions (default 0,0.1,0.2,0.3,0.4,0.5)")
+    p.add_argument("--attack", choices=sim.ATTACKS, default=None,
+                   help="adversary model (default: the config's, else spoofing)")
+    p.set_defaults(handler=cmd_malicious)
+    p = sub.add_parser("reproduce", parents=[common, many],
+                       help="all three experiments, every figure and paper_comparison.csv")
+    p.set_defaults(handler=cmd_reproduce)
+
+    p = sub.add_parser("compare", parents=[common, many],
+                       help="paired comparison of presets and scenario variants: compare.csv")
+    p.add_argument("--presets", default="paper,default",
+                   help="comma-separated presets to compare (default paper,default)")
+    p.add_argument("--variants", type=Path, nargs="*", default=[], metavar="TOML",
+                   help="scenario files to compare as well (named by their file stem)")
+    p.add_argument("--attack", choices=sim.ATTACKS, default="spoofing",
+                   help="adversary model of the sweep rows (default spoofing)")
+    p.set_defaults(handler=cmd_compare)
+
+    p = sub.add_parser("replay", help="replay real UWB recordings: murp (3 quadrotors) or plaza "
+                       "(robot and beacons)")
+    p.add_argument("dataset", choices=("murp", "plaza"), help="which recording format")
+    p.add_argument("--data", type=Path, required=True, metavar="PATH",
+                   help="murp: the folder holding one folder per trial; plaza: Plaza1_.mat, or "
+                   "the folder holding it and Plaza1_DR.txt / Plaza1_TD.txt")
+    p.add_argument("--trials", default=None,
+                   help="murp: comma-separated trial folders (default: all in --data)")
+    p.add_argument("--presets", default=None,
+                   help="murp: presets (default paper,default); plaza: methods (default "
+                   "paper,default,default+huber,default+bias)")
+    p.add_argument("--runs", type=_positive_int, default=10,
+                   help="murp: seeds of synthetic fixes per trial (default 10)")
+    p.add_argument("--seed", type=_seed, default=1, help="master seed (default 1)")
+    p.add_argument("--fix-sigma", type=float, default=1.0, metavar="M",
+                   help="murp: synthetic fix noise per axis, metres (default 1.0)")
+    p.add_argument("--spoofer", action="store_true",
+                   help="murp: also replay with one vehicle spoofing (drawn per seed)")
+    p.add_argument("--column", default="r", metavar="NAME",
+                   help="murp: the range column, r (the aggregate centre-to-centre range, "
+                   "default) or a single antenna pair such as 1_1")
+    p.add_argument("--no-calibration", action="store_true",
+                   help="murp: use ranges as measured (default: bias and sigma per pair from "
+                   "the other trials)")
+    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                   help="output directory (default: results)")
+    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+                   help="figure format (default: png)")
+    p.add_argument("--quiet", action="store_true", help="no summary printout")
+    p.set_defaults(handler=cmd_replay)
+
+    p = sub.add_parser("spread", help="set several reproduce outputs beside the published numbers")
+    p.add_argument("dirs", nargs="+", type=Path, metavar="DIR",
+                   help="output directories of `fg-refine reproduce` (different --seed)")
+    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                   help="where reproduction_spread.csv goes (default: results)")
+    p.add_argument("--quiet", action="store_true", help="do not print the table")
+    p.set_defaults(handler=cmd_spread)
+    return parser
+
+
+def _scenario(args, preset_default: str | None = None) -> sim.Scenario:
+    scenario = sim.Scenario.load(args.config) if args.config else sim.Scenario.paper()
+    preset = args.preset or preset_default
+    if preset:
+        scenario = scenario.with_(refine={"preset": preset})
+    return scenario
+
+
+def _options(args, out: Path, runner: Runner | None = None) -> ex.RunOptions:
+    jobs = args.jobs or (os.cpu_count() or 1)
+    return ex.RunOptions(backend=args.backend, executor=args.executor, jobs=jobs,
+                         scheduler=args.scheduler, chunk_runs=args.chunk_runs,
+                         cache_dir=out / ".chunks", resume=args.resume, runner=runner)
+
+
+def _runner(args) -> Runner:
+    if args.scheduler and args.executor != "dask":
+        raise UsageError("fg-refine: --scheduler needs --executor dask")
+    return Runner(args.executor, args.jobs or (os.cpu_count() or 1), args.scheduler)
+
+
+def _progress(args, label: str):
+    return None if args.quiet else ProgressBar(label)
+
+
+def _say(args, text: str) -> None:
+    if not args.quiet:
+        print(text, file=sys.stderr)
+
+
+def cmd_run(args, out: Path) -> list[Path]:
+    scenario = _scenario(args)
+    rows = sim.run(scenario, args.seed)
+    written = [write_csv(rows, out / "epochs.csv")]
+    fig = fg.snapshot_figure(rows, args.epoch)
+    written.append(save_figure(fig, out / f"snapshot.{args.format}", args.format))
+    return written
+
+
+def _write_ensemble(args, out: Path, result: ex.EnsembleResult) -> list[Path]:
+    fig = fg.ensemble_figure(result.epochs)
+    return [write_csv(result.epochs, out / "ensemble_epochs.csv"),
+            write_csv(result.runs, out / "ensemble_runs.csv"),
+            save_figure(fig, out / f"ensemble.{args.format}", args.format)]
+
+
+def _write_cold(args, out: Path, result: ex.ColdStartResult) -> list[Path]:
+    fig = fg.cold_start_figure(result.epochs, result.runs)
+    return [write_csv(result.summary, out / "cold_start_summary.csv"),
+            write_csv(result.epochs, out / "cold_start_epochs.csv"),
+            write_csv(result.runs, out / "cold_start_runs.csv"),
+            save_figure(fig, out / f"cold_start.{args.format}", args.format)]
+
+
+def _write_sweep(args, out: Path, result: ex.SweepResult) -> list[Path]:
+    fig = fg.sweep_figure(result.table)
+    return [write_csv(result.table, out / "malicious_sweep.csv"),
+            write_csv(result.runs, out / "malicious_runs.csv"),
+            save_figure(fig, out / f"malicious_sweep.{args.format}", args.format)]
+
+
+def cmd_ensemble(args, out: Path) -> list[Path]:
+    scenario = _scenario(args)
+    with _runner(args) as runner:
+        result = ex.ensemble(scenario, args.runs, args.seed, _progress(args, "ensemble"),
+                             _options(args, out, runner))
+    return _write_ensemble(args, out, result)
+
+
+def cmd_cold_start(args, out: Path) -> list[Path]:
+    scenario = _scenario(args)
+    with _runner(args) as runner:
+        result = ex.cold_start(scenario, args.runs, args.seed, _progress(args, "cold-start"),
+                               options=_options(args, out, runner))
+    return _write_cold(args, out, result)
+
+
+def cmd_malicious(args, out: Path) -> list[Path]:
+    scenario = _scenario(args)
+    if args.attack:
+        scenario = scenario.with_(adversary={"attack": args.attack})
+    with _runner(args) as runner:
+        result = ex.malicious_sweep(scenario, args.runs, args.seed, args.fractions,
+                                    _progress(args, "malicious"), _options(args, out, runner))
+    return _write_sweep(args, out, result)
+
+
+def cmd_reproduce(args, out: Path) -> list[Path]:
+    scenario = _scenario(args, preset_default="paper")
+    rows = sim.run(scenario, PAPER_SNAPSHOT_SEED)
+    written = [write_csv(rows, out / "epochs.csv"),
+               save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
+                           args.format)]
+    with _runner(args) as runner:
+        ens, cold, sweep = ex.reproduce(scenario, args.runs, args.seed,
+                                        _progress(args, "reproduce"), _options(args, out, runner))
+    written += _write_ensemble(args, out, ens)
+    written += _write_cold(args, out, cold)
+    written += _write_sweep(args, out, sweep)
+    comparison = paper_comparison(ens, cold, sweep)
+    written.append(write_csv(comparison, out / "paper_comparison.csv"))
+    if not args.quiet:
+        print(comparison.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    return written
+
+
+def cmd_compare(args, out: Path) -> list[Path]:
+    from .compare import COMPARE_METRICS, compare
+
+    base = sim.Scenario.load(args.config) if args.config else sim.Scenario.paper()
+    variants = {}
+    for preset in [p.strip() for p in args.presets.split(",") if p.strip()]:
+        if preset not in sim.PRESETS:
+            raise UsageError(f"fg-refine compare: unknown preset {preset!r}; presets are "
+                             f"{', '.join(sim.PRESETS)}")
+        variants[preset] = base.with_(refine={"preset": preset})
+    for path in args.variants:
+        variants[path.stem] = sim.Scenario.load(path)
+    if not variants:
+        raise UsageError("fg-refine compare: give at least one preset or variant")
+    with _runner(args) as runner:
+        table = compare(variants, args.runs, args.seed, args.attack, _options(args, out, runner),
+                        _progress(args, "compare"))
+    table.insert(1, "meaning", [COMPARE_METRICS[k] for k in table["metric"]])
+    if not args.quiet:
+        print(table.drop(columns="meaning").to_string(index=False,
+                                                      float_format=lambda v: f"{v:.3f}"))
+    return [write_csv(table, out / "compare.csv")]
+
+
+def cmd_replay(args, out: Path) -> list[Path]:
+    from sim import realdata as rd
+
+    from . import replay as rp
+
+    names = [x.strip() for x in args.presets.split(",") if x.strip()] if args.presets else None
+    written: list[Path] = []
+    if args.dataset == "murp":
+        presets = names or ["paper", "default"]
+        bad = [x for x in presets if x not in sim.PRESETS]
+        if bad:
+            raise UsageError(f"fg-refine replay murp: unknown preset {bad[0]!r}; presets are "
+                             f"{', '.join(sim.PRESETS)}")
+        if not args.fix_sigma > 0:
+            raise UsageError("fg-refine replay: --fix-sigma must be positive")
+        trials = rd.load_murp(args.data, args.trials.split(",") if args.trials else None,
+                              column=args.column)
+        rows = rp.replay_murp(trials, presets, args.runs, args.seed, args.fix_sigma,
+                              calibrate=not args.no_calibration)
+        if args.spoofer:
+            rows = pd.concat([rows, rp.replay_murp(trials, presets, args.runs, args.seed,
+                                                   args.fix_sigma, spoofer=True,
+                                                   calibrate=not args.no_calibration)],
+                             ignore_index=True)
+        summary = rp.murp_summary(rows)
+        written.append(write_csv(rows, out / "replay_murp.csv"))
+        for trial in trials:
+            written.append(save_figure(rp.murp_error_figure(rows[rows.attack == "none"], trial),
+                                       out / f"replay_murp_{trial}_error.{args.format}",
+                                       args.format))
+            written.append(save_figure(rp.murp_trajectory_figure(rows[rows.attack == "none"],
+                                                                 trial),
+                                       out / f"replay_murp_{trial}_xy.{args.format}",
+                                       args.format))
+    else:
+        methods = names or list(rd.PLAZA_METHODS)
+        bad = [x for x in methods if x not in rd.PLAZA_METHODS]
+        if bad:
+            raise UsageError(f"fg-refine replay plaza: unknown method {bad[0]!r}; methods are "
+                             f"{', '.join(rd.PLAZA_METHODS)}")
+        data = rd.load_plaza(args.data)
+        rows = rp.replay_plaza_all(data, methods)
+        summary = rp.plaza_summary(rows)
+        written.append(write_csv(rows, out / "replay_plaza.csv"))
+        written.append(save_figure(rp.plaza_figure(rows, data.beacons),
+                                   out / f"replay_plaza.{args.format}", args.format))
+    written.append(write_csv(summary, out / "replay_summary.csv"))
+    if not args.quiet:
+        print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return written
+
+
+def cmd_spread(args, out: Path) -> list[Path]:
+    frames = []
+    for d in args.dirs:
+        path = d / "paper_comparison.csv"
+        try:
+            frames.append(pd.read_csv(path))
+        except (OSError, pd.errors.ParserError) as exc:
+            raise UsageError(f"fg-refine spread: cannot read {path}: {exc}") from None
+    if len(frames) < 2:
+        raise UsageError("fg-refine spread: give at least two reproduce output directories")
+    table = spread_table(frames)
+    if not args.quiet:
+        print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    return [write_csv(table, out / "reproduction_spread.csv")]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        out = prepare_out_dir(args.out)
+        written = args.handler(args, out)
+    except UsageError as exc:
+        print(f"{exc}", file=sys.stderr)
+        return 2
+    except (FgRefineError, OutputError) as exc:
+        print(f"fg-refine: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenProcessPool:
+        print("fg-refine: error: a worker process died (out of memory?); finished chunks are "
+              "kept in --out/.chunks: rerun with --resume", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("fg-refine: interrupted; files already written are complete, finished chunks are "
+              "kept in --out/.chunks (rerun with --resume)", file=sys.stderr)
+        return 130
+    _say(args, "wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
