@@ -103,8 +103,8 @@ def bench_parallel(runs: int, repeats: int, backend: str) -> None:
 
 _CHILD = """
 import json, resource, sys, time
-import scipy.spatial  # imported lazily by large swarms: a one-time cost, kept out of the timing
-import sim
+import pandas, scipy.spatial  # imported lazily (the table, large swarms): one-time costs,
+import sim                     # kept out of the timing
 n = int(sys.argv[1])
 s = sim.Scenario.paper().with_(world={"n_uavs": n, "box_m": 50.0 * (n / 10) ** (1 / 3)})
 start = time.perf_counter()
