@@ -204,6 +204,8 @@ class TrustConfig(_Validated):
     mean_limit : the ``nis`` rule also flags while |mbar| > mean_limit (see FLAG_RULES; > 0,
         inf turns the test off). With ``residual_scale = "range"`` no covariance is counted
         (b = 0, residuals over sigma_d).
+    mean_floor_m : the mean test flags only while the bias it sees is also at least this many
+        metres, |mbar| x this epoch's scale >= mean_floor_m (>= 0; 0: any size).
     """
 
     enabled: bool = True
@@ -215,7 +217,8 @@ class TrustConfig(_Validated):
     flag_rule: str = "nis"
     nis_eta: float = 0.9
     nis_limit: float = 2.5
-    mean_limit: float = math.inf
+    mean_limit: float = 0.8
+    mean_floor_m: float = 2.0
 
     def __post_init__(self) -> None:
         v.choice("TrustConfig.residual_scale", self.residual_scale, RESIDUAL_SCALES)
@@ -224,6 +227,7 @@ class TrustConfig(_Validated):
         v.real("TrustConfig.nis_limit", self.nis_limit, low=0.0, low_open=True)
         v.real("TrustConfig.mean_limit", self.mean_limit, low=0.0, low_open=True,
                allow_inf=True)
+        v.real("TrustConfig.mean_floor_m", self.mean_floor_m, low=0.0)
         if not isinstance(self.enabled, bool):
             raise FgRefineError(f"TrustConfig.enabled must be a bool, got {self.enabled!r}")
         v.real("TrustConfig.lam", self.lam, low=0.0, low_open=True)
@@ -236,7 +240,7 @@ class TrustConfig(_Validated):
         """lambda = 2, eta = 0.8, s_min = 0.2, sbar starting at 0.8, residuals in sigma_d, flag
         while sbar < s_min."""
         return cls(enabled=True, lam=2.0, eta=0.8, s_min=0.2, initial=0.8, residual_scale="range",
-                   flag_rule="score", mean_limit=math.inf)
+                   flag_rule="score", mean_limit=math.inf, mean_floor_m=0.0)
 
 
 @dataclass(frozen=True)

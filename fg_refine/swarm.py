@@ -291,7 +291,8 @@ class SwarmNodes:
                     mbar[sel_valid] = (tc.nis_eta * self.mean.get(keys)
                                        + (1.0 - tc.nis_eta) * e[sel_valid])
                     self.mean.set(keys, mbar[sel_valid])
-                    flagged |= sel_valid & (np.abs(mbar) > tc.mean_limit)
+                    flagged |= sel_valid & (np.abs(mbar) > tc.mean_limit) & (
+                        np.abs(mbar) * scale >= tc.mean_floor_m)
             else:
                 flagged = sel_valid & (sbar < tc.s_min)
             weight = np.where(flagged, 0.0, sel_q * sbar)

@@ -152,7 +152,8 @@ class TrustTracker:
                             + (1.0 - cfg.nis_eta) * e)
                     self._mbar[nb.id] = mbar
                     mean[nb.id] = mbar
-                    bad = bad or abs(mbar) > cfg.mean_limit
+                    bad = bad or (abs(mbar) > cfg.mean_limit
+                                  and abs(mbar) * scale >= cfg.mean_floor_m)
             else:
                 bad = cfg.enabled and sbar < cfg.s_min
             if bad:

@@ -85,7 +85,8 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
     for key, field_name in (("trust_lambda", "lam"), ("trust_eta", "eta"),
                             ("trust_initial", "initial"), ("trust_nis_eta", "nis_eta"),
                             ("trust_nis_limit", "nis_limit"),
-                            ("trust_mean_limit", "mean_limit")):
+                            ("trust_mean_limit", "mean_limit"),
+                            ("trust_mean_floor_m", "mean_floor_m")):
         if getattr(rf, key) != -1.0:
             trust = trust.replace(**{field_name: float(getattr(rf, key))})
     refine = base.refine

@@ -234,7 +234,7 @@ class Refine:
       ``fusion`` ("independent" or "covariance_intersection");
     - TrustConfig: ``residual_scale``, ``trust_flag_rule`` (flag_rule), ``trust_lambda`` (lam),
       ``trust_eta`` (eta), ``trust_initial`` (initial), ``trust_nis_eta``, ``trust_nis_limit``,
-      ``trust_mean_limit`` (mean_limit; inf for off);
+      ``trust_mean_limit`` (mean_limit; inf for off), ``trust_mean_floor_m`` (mean_floor_m);
     - NodeConfig: ``gamma_boot`` (>= 1), ``loss_prior``, ``loss_speed_mps``, ``process_speed_mps``,
       ``neighbour_speed_mps`` (m/s per axis), ``select_unflagged``, ``fuse_previous``
       ("true" or "false"), ``trust_reference`` ("fix" or "prior"), ``motion_model``
@@ -267,6 +267,7 @@ class Refine:
     accel_sigma_mps2: float = -1.0
     gamma_boot: float = -1.0
     trust_mean_limit: float = -1.0
+    trust_mean_floor_m: float = -1.0
     fusion: str = ""
 
     def __post_init__(self) -> None:
@@ -289,7 +290,7 @@ class Refine:
                           ("trust_nis_limit", math.inf), ("loss_speed_mps", math.inf),
                           ("process_speed_mps", math.inf), ("neighbour_speed_mps", math.inf),
                           ("speed_sigma_mps", math.inf), ("accel_sigma_mps2", math.inf),
-                          ("trust_mean_limit", math.inf)):
+                          ("trust_mean_limit", math.inf), ("trust_mean_floor_m", math.inf)):
             value = getattr(self, key)
             ok = isinstance(value, float | int) and not isinstance(value, bool) and (
                 value == -1.0 or 0.0 <= value <= high)

@@ -161,7 +161,7 @@ def test_nis_rule_by_hand_and_recovery():
 def test_mean_test_by_hand_catches_a_steady_range_bias():
     # reference at the origin with 2 I, neighbour at (10, 0, 0) with 2 I, range sigma 1 m:
     # scale^2 = 1 + 2 + 2 = 5; b = (12 - 4) / (2 * 10) = 0.4 m
-    cfg = fr.TrustConfig(nis_eta=0.5, nis_limit=3.0, mean_limit=1.0)
+    cfg = fr.TrustConfig(nis_eta=0.5, nis_limit=3.0, mean_limit=1.0, mean_floor_m=0.0)
     tracker = fr.TrustTracker(cfg)
     nb_cov, ref_cov = 2.0 * np.eye(3), 2.0 * np.eye(3)
     link = fr.Neighbour(1, [10.0, 0.0, 0.0], 12.0, 1.0, covariance=nb_cov)
@@ -182,6 +182,9 @@ def test_mean_test_by_hand_catches_a_steady_range_bias():
     for _ in range(10):
         out = calm.update([0.0, 0.0, 0.0], [link], reference_covariance=ref_cov)
     assert not out.flagged and out.mean == {}
+    # the default has the test on, with its 2 m floor; the published rule has neither
+    assert (fr.TrustConfig().mean_limit, fr.TrustConfig().mean_floor_m) == (0.8, 2.0)
+    assert fr.TrustConfig.paper().mean_limit == math.inf
     # an unbiased neighbour's mean stays at 0 once b is counted: the expected distance between
     # two noisy points 10 m apart, by simulation, exceeds 10 by b (second path to b)
     rng = np.random.default_rng(2)
@@ -189,6 +192,16 @@ def test_mean_test_by_hand_catches_a_steady_range_bias():
     assert d.mean() - 10.0 == pytest.approx(0.4, abs=0.03)
     with pytest.raises(fr.FgRefineError, match="mean_limit"):
         fr.TrustConfig(mean_limit=0.0)
+    # the floor: the same steady mismatch is 2.4 m (e sigmas x scale sqrt(5)), so a 2 m floor
+    # keeps the flag and a 3 m floor drops it; nbar never passes its limit either way
+    for floor, want in ((2.0, True), (3.0, False)):
+        t = fr.TrustTracker(cfg.replace(mean_floor_m=floor))
+        for _ in range(30):
+            out = t.update([0.0, 0.0, 0.0], [link], reference_covariance=ref_cov)
+        assert out.mean[1] * math.sqrt(5.0) == pytest.approx(2.4, rel=1e-6)
+        assert bool(out.flagged) is want
+    with pytest.raises(fr.FgRefineError, match="mean_floor_m"):
+        fr.TrustConfig(mean_floor_m=-1.0)
     # on the range scale: b = 0 and e = (12 - 10) / 1 = 2, so mbar = 1 after one check
     plain = fr.TrustTracker(cfg.replace(residual_scale="range"))
     out = plain.update([0.0, 0.0, 0.0], [link], reference_covariance=ref_cov)
