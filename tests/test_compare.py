@@ -29,6 +29,15 @@ def test_compare_equals_the_experiments_run_one_by_one():
         post = per_epoch.loc[10:]
         assert t.loc["ensemble_post_epochs_better", name] == float(
             (post.refined_err < post.local_err).sum())
+        # detection at the last epoch and the first detection, from the counts in the rows
+        last = honest[honest.epoch == honest.epoch.max()]
+        flagged, bad = last.n_flagged.sum(), last.n_flagged_malicious.sum()
+        assert t.loc["precision_final", name] == pytest.approx(bad / flagged)
+        assert t.loc["recall_final", name] == pytest.approx(
+            bad / last.n_selected_malicious.sum())
+        firsts = [g.epoch[g.n_flagged_malicious > 0].min() for _, g in honest.groupby("run")]
+        firsts = [f for f in firsts if f == f]
+        assert t.loc["first_detection_epoch_median", name] == float(np.median(firsts))
         coh = cold_start(scenario, 3, 4).summary.set_index("metric")
         assert t.loc["cohort_post_refined_m", name] == pytest.approx(
             coh.loc["post_mean", "refined"], rel=1e-12)
