@@ -27,9 +27,6 @@ import sim
 
 __all__ = ["Task", "REDUCERS", "compute", "as_frame"]
 
-#: The reductions a task can name (module docstring).
-REDUCERS = ("ensemble", "cohort", "final", "rows")
-
 #: Part of every chunk's key: bump it when what a chunk holds changes, so that ``--resume``
 #: never mixes chunks of two formats.
 FORMAT = 2
@@ -60,6 +57,8 @@ NEEDS = {
     "cohort": ("run", "epoch", "cohort", "baseline_err", "refined_err"),
     "final": ("run", "epoch", "honest", "refined_err"),
 }
+#: The reductions a task can name (module docstring).
+REDUCERS = (*NEEDS, "rows")
 
 
 def compute(task: Task) -> dict:

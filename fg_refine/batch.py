@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .ci import intersection_weight, range_information
+from .ci import weight_after_solve
 from .config import COST_RTOL, MAX_HALVINGS, RefineConfig
 from .errors import FgRefineError
 from .refine import check_neighbours, inflate_neighbours
@@ -265,19 +265,14 @@ def solve_batch(problems: BatchProblems, config: RefineConfig | None = None,
     # covariance intersection (fg_refine.ci), as refine_uav: w from the first solve
     pb = problems
     active = first.used.any(axis=1)
-    prior_info = np.linalg.inv(pb.prior_covariance + config.prior_jitter_m2 * np.eye(3))
     w = np.ones(pb.prior_position.shape[0])
     if active.any():
-        w[active] = intersection_weight(prior_info[active],
-                                        range_information(prior_info[active],
-                                                          first.covariance[active]))
-    scaled = BatchProblems(pb.prior_position, pb.prior_covariance / w[:, None, None],
-                           pb.positions, pb.ranges, pb.sigmas, pb.weights * (1.0 - w)[:, None])
-    second = _solve(scaled, config, with_cost)
-    lonely = ~second.used.any(axis=1)  # w = 1: the prior alone, as it came
-    second.position[lonely] = pb.prior_position[lonely]
-    second.covariance[lonely] = pb.prior_covariance[lonely]
-    second.cost[lonely] = 0.0
+        w[active] = weight_after_solve(pb.prior_covariance[active], first.covariance[active],
+                                       config.prior_jitter_m2)
+    # rows left with no range (w = 1) come back as their prior: the marginal rule's no-solve
+    second = _solve(BatchProblems(pb.prior_position, pb.prior_covariance / w[:, None, None],
+                                  pb.positions, pb.ranges, pb.sigmas,
+                                  pb.weights * (1.0 - w)[:, None]), config, with_cost)
     return BatchResult(second.position, second.covariance, first.iterations + second.iterations,
                        first.converged & second.converged, second.cost, second.used)
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["intersection_weight", "range_information"]
+__all__ = ["intersection_weight", "range_information", "weight_after_solve"]
 
 #: The smallest weight given to the prior (the bisection's lower end).
 MIN_WEIGHT = 1e-6
@@ -56,3 +56,11 @@ def intersection_weight(prior_info: np.ndarray, range_info: np.ndarray,
         lo = np.where(up, mid, lo)
         hi = np.where(up, hi, mid)
     return np.where(at_one, 1.0, 0.5 * (lo + hi))
+
+
+def weight_after_solve(prior_covariance: np.ndarray, posterior_covariance: np.ndarray,
+                       prior_jitter_m2: float = 0.0) -> np.ndarray:
+    """w for problems whose independent solve gave ``posterior_covariance``: Lambda_p from the
+    prior (with the graph's jitter), Lambda_r read off the solve. (..., 3, 3) in, (...) out."""
+    prior_info = np.linalg.inv(prior_covariance + prior_jitter_m2 * np.eye(3))
+    return intersection_weight(prior_info, range_information(prior_info, posterior_covariance))

@@ -110,10 +110,9 @@ def refine_uav(
     if config.fusion == "independent":
         return first
     # covariance intersection (fg_refine.ci): w from the first solve, then the scaled graph
-    from .ci import intersection_weight, range_information
+    from .ci import weight_after_solve
 
-    prior_info = np.linalg.inv(prior.covariance + config.prior_jitter_m2 * np.eye(3))
-    w = float(intersection_weight(prior_info, range_information(prior_info, first.covariance)))
+    w = float(weight_after_solve(prior.covariance, first.covariance, config.prior_jitter_m2))
     scaled = [nb.with_weight(nb.weight * (1.0 - w)) for nb in active]
     scaled = [nb for nb in scaled if nb.weight > 0.0]
     if not scaled:

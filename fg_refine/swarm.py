@@ -18,6 +18,7 @@ from .batch import BatchProblems, solve_batch
 from .config import NodeConfig
 from .errors import FgRefineError
 from .node import fuse_with_prediction
+from .trust import mean_flags, signed_residual
 
 __all__ = ["Candidates", "SwarmStep", "SwarmNodes", "MODE_CODES"]
 
@@ -259,17 +260,15 @@ class SwarmNodes:
         dist = np.sqrt(np.einsum("bkd,bkd->bk", diff, diff))
         tc = cfg.trust
         scale = np.where(sel_valid, sel_sigma, 1.0)
-        trace = los = np.zeros(dist.shape)  # no covariance counted on the range scale
-        if tc.residual_scale == "full":
+        full = tc.residual_scale == "full"
+        var = scale**2
+        if full:
             ref_cov = prior_cov if by_prior else np.where(fix_available[:, None, None],
                                                           fix_covariance, prior_cov)
-            var = scale**2 + _los_variance(ref, sel_pos, np.broadcast_to(
+            var = var + _los_variance(ref, sel_pos, np.broadcast_to(
                 ref_cov[:, None], sel_pos.shape + (3,)))
-            trace = np.broadcast_to(np.trace(ref_cov, axis1=1, axis2=2)[:, None], dist.shape)
             if sel_cov is not None:
                 var += _los_variance(ref, sel_pos, sel_cov)
-                trace = trace + np.trace(sel_cov, axis1=2, axis2=3)
-            los = var - scale**2
             scale = np.sqrt(np.maximum(var, 0.0))
         eps = np.abs(dist - sel_range) / scale
         if tc.enabled:
@@ -285,14 +284,18 @@ class SwarmNodes:
                 self.nis.set(keys, nbar[sel_valid])
                 flagged = sel_valid & (nbar > tc.nis_limit)
                 if np.isfinite(tc.mean_limit):  # TrustTracker.update, the mean test
-                    floor = np.maximum(np.maximum(dist, np.sqrt(trace)), 1e-12)
-                    e = (sel_range - dist + (trace - los) / (2.0 * floor)) / scale
+                    trace = 0.0
+                    if full:
+                        trace = np.trace(ref_cov, axis1=1, axis2=2)[:, None]
+                        if sel_cov is not None:
+                            trace = trace + np.trace(sel_cov, axis1=2, axis2=3)
+                    los = var - np.where(sel_valid, sel_sigma, 1.0) ** 2  # positions' part
+                    e = signed_residual(sel_range, dist, trace, los, scale)
                     mbar = np.zeros(sel_ids.shape)
                     mbar[sel_valid] = (tc.nis_eta * self.mean.get(keys)
                                        + (1.0 - tc.nis_eta) * e[sel_valid])
                     self.mean.set(keys, mbar[sel_valid])
-                    flagged |= sel_valid & (np.abs(mbar) > tc.mean_limit) & (
-                        np.abs(mbar) * scale >= tc.mean_floor_m)
+                    flagged |= sel_valid & mean_flags(mbar, scale, tc)
             else:
                 flagged = sel_valid & (sbar < tc.s_min)
             weight = np.where(flagged, 0.0, sel_q * sbar)

@@ -28,7 +28,22 @@ from .errors import FgRefineError
 from .refine import check_neighbours, line_of_sight_variance
 from .types import Neighbour, NeighbourId
 
-__all__ = ["TrustTracker", "TrustUpdate"]
+__all__ = ["TrustTracker", "TrustUpdate", "signed_residual", "mean_flags"]
+
+
+def signed_residual(range_m, dist_m, trace_m2, los_m2, scale_m):
+    """e of the mean test (config.FLAG_RULES): (d^ - ||p_ref - p^_j|| + b) / scale with
+    b = (tr Sigma - u^T Sigma u) / (2 max(||p_ref - p^_j||, sqrt(tr Sigma))), Sigma the two
+    positions' covariances summed (trace ``trace_m2``, on the line of sight ``los_m2``; both 0
+    on the range scale). Scalars or arrays (the batched path calls it too)."""
+    floor = np.maximum(np.maximum(dist_m, np.sqrt(trace_m2)), 1e-12)
+    return (range_m - dist_m + (trace_m2 - los_m2) / (2.0 * floor)) / scale_m
+
+
+def mean_flags(mbar, scale_m, config: TrustConfig):
+    """Whether the mean test flags: |mbar| > mean_limit and the bias |mbar| x scale is at least
+    mean_floor_m metres. Scalars or arrays."""
+    return (np.abs(mbar) > config.mean_limit) & (np.abs(mbar) * scale_m >= config.mean_floor_m)
 
 
 @dataclass(frozen=True)
@@ -117,15 +132,12 @@ class TrustTracker:
             diff = ref - nb.position
             dist = math.sqrt(float(diff @ diff))
             scale = nb.range_sigma
-            trace = 0.0
+            var = nb.range_sigma**2
             if full:
-                var = nb.range_sigma**2
                 if nb.covariance is not None:
                     var += line_of_sight_variance(ref, nb.position, nb.covariance)
-                    trace += float(np.trace(nb.covariance))
                 if ref_cov is not None:
                     var += line_of_sight_variance(ref, nb.position, ref_cov)
-                    trace += float(np.trace(ref_cov))
                 scale = math.sqrt(max(var, 0.0))
             eps = abs(dist - nb.range) / scale
             s = math.exp(-eps * eps / two_lam_sq)
@@ -144,16 +156,18 @@ class TrustTracker:
                 nis[nb.id] = nbar
                 bad = nbar > cfg.nis_limit
                 if by_mean:
-                    # b: how much the position noise lengthens the distance on average
-                    los = var - nb.range_sigma**2 if full else 0.0
-                    b = (trace - los) / (2.0 * max(dist, math.sqrt(trace), 1e-12))
-                    e = (nb.range - dist + b) / scale
+                    trace = 0.0
+                    if full:
+                        for cov in (nb.covariance, ref_cov):
+                            if cov is not None:
+                                trace += float(np.trace(cov))
+                    los = var - nb.range_sigma**2  # the positions' part of the scale
+                    e = float(signed_residual(nb.range, dist, trace, los, scale))
                     mbar = (cfg.nis_eta * self._mbar.get(nb.id, 0.0)
                             + (1.0 - cfg.nis_eta) * e)
                     self._mbar[nb.id] = mbar
                     mean[nb.id] = mbar
-                    bad = bad or (abs(mbar) > cfg.mean_limit
-                                  and abs(mbar) * scale >= cfg.mean_floor_m)
+                    bad = bad or bool(mean_flags(mbar, scale, cfg))
             else:
                 bad = cfg.enabled and sbar < cfg.s_min
             if bad:
