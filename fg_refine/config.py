@@ -15,7 +15,8 @@ from . import _validation as v
 from .errors import FgRefineError
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
-           "FLAG_RULES", "FUSIONS", "MOTION_MODELS", "RefineConfig", "TrustConfig", "NodeConfig"]
+           "FLAG_RULES", "WEIGHT_RULES", "FUSIONS", "MOTION_MODELS", "RefineConfig", "TrustConfig",
+           "NodeConfig"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.6851,
@@ -67,6 +68,9 @@ RESIDUAL_SCALES = ("range", "full")
 #: average, but mbar by beta, while mbar's spread shrinks to sqrt((1 - eta) / (1 + eta)) of one
 #: residual's for independent residuals.
 FLAG_RULES = ("score", "nis")
+
+#: How trust turns into a range factor's weight omega (TrustConfig.weight_rule).
+WEIGHT_RULES = ("quality_score", "gate")
 
 #: How a node carries its state between epochs (NodeConfig.motion_model).
 MOTION_MODELS = ("random_walk", "constant_velocity")
@@ -206,6 +210,11 @@ class TrustConfig(_Validated):
         (b = 0, residuals over sigma_d).
     mean_floor_m : the mean test flags only while the bias it sees is also at least this many
         metres, |mbar| x this epoch's scale >= mean_floor_m (>= 0; 0: any size).
+    weight_rule : ``quality_score`` (published): omega = q sbar, 0 while flagged. ``gate``:
+        omega = 1, 0 while flagged: trust only decides whether a range enters, and how much it
+        says is left to its variance (sigma_d^2, with neighbour uncertainty the neighbour's
+        covariance on the line of sight too), which q and sbar would otherwise shrink by a
+        factor that no measurement sets.
     """
 
     enabled: bool = True
@@ -219,8 +228,10 @@ class TrustConfig(_Validated):
     nis_limit: float = 2.5
     mean_limit: float = 0.8
     mean_floor_m: float = 2.0
+    weight_rule: str = "quality_score"
 
     def __post_init__(self) -> None:
+        v.choice("TrustConfig.weight_rule", self.weight_rule, WEIGHT_RULES)
         v.choice("TrustConfig.residual_scale", self.residual_scale, RESIDUAL_SCALES)
         v.choice("TrustConfig.flag_rule", self.flag_rule, FLAG_RULES)
         v.real("TrustConfig.nis_eta", self.nis_eta, low=0.0, high=1.0, high_open=True)
@@ -240,7 +251,8 @@ class TrustConfig(_Validated):
         """lambda = 2, eta = 0.8, s_min = 0.2, sbar starting at 0.8, residuals in sigma_d, flag
         while sbar < s_min."""
         return cls(enabled=True, lam=2.0, eta=0.8, s_min=0.2, initial=0.8, residual_scale="range",
-                   flag_rule="score", mean_limit=math.inf, mean_floor_m=0.0)
+                   flag_rule="score", mean_limit=math.inf, mean_floor_m=0.0,
+                   weight_rule="quality_score")
 
 
 @dataclass(frozen=True)
@@ -294,6 +306,17 @@ class NodeConfig(_Validated):
         those n. True: trust checks every fresh message of good enough quality, and the budget n
         goes to the best links among the neighbours not flagged (flagged ones fill any slots
         left, at weight 0), so a flagged attacker no longer takes an honest neighbour's slot.
+    outage_window : 0 (published): a missing fix is one filter step on the loss prior. N >= 1
+        epochs: while the fix is missing, the node solves its last min(N, outage length) epochs
+        again as one trajectory (fg_refine.outage): the state before them, the random walk of
+        ``outage_speed_mps`` (or the measured velocity) between them and every range they used,
+        relinearised together. The loss prior still serves trust and selection. Needs the
+        ``random_walk`` motion model, the ``marginal`` covariance rule without damping, the
+        ``independent`` fusion, and neighbour uncertainty ``exact`` or ``inflate``.
+    outage_speed_mps : the random walk's speed per axis between the epochs of an outage window
+        (m/s, > 0). Larger than the swarm's speeds on purpose: the neighbours' reported
+        positions are filtered, so their errors are correlated over epochs, which the window
+        would otherwise count as independent news.
     """
 
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(unreported_variance_m2=100.0))
@@ -316,6 +339,8 @@ class NodeConfig(_Validated):
     motion_model: str = "random_walk"
     speed_sigma_mps: float = 1.0
     accel_sigma_mps2: float = 0.5
+    outage_window: int = 0
+    outage_speed_mps: float = 4.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.refine, RefineConfig):
@@ -352,6 +377,20 @@ class NodeConfig(_Validated):
                                 "no_neighbour_rule='prior', got "
                                 f"{self.fuse_previous!r}, {self.loss_prior!r}, "
                                 f"{self.no_neighbour_rule!r}")
+        v.integer("NodeConfig.outage_window", self.outage_window, low=0)
+        v.real("NodeConfig.outage_speed_mps", self.outage_speed_mps, low=0.0, low_open=True)
+        rc = self.refine
+        if self.outage_window and (
+                self.motion_model != "random_walk" or rc.covariance_rule != "marginal"
+                or rc.damping != 0.0 or rc.fusion != "independent" or rc.kernel == "gnc"
+                or rc.neighbour_uncertainty == "variables"):
+            raise FgRefineError(
+                "NodeConfig.outage_window > 0 needs motion_model='random_walk' and a RefineConfig "
+                "with covariance_rule='marginal', damping=0, fusion='independent', a kernel "
+                "other than 'gnc' and neighbour_uncertainty 'exact' or 'inflate'; got "
+                f"{self.motion_model!r}, {rc.covariance_rule!r}, {rc.damping!r}, "
+                f"{rc.fusion!r}, {rc.kernel!r}, {rc.neighbour_uncertainty!r} "
+                "(outage_window=0 turns the smoother off)")
 
     @classmethod
     def paper(cls) -> NodeConfig:

@@ -17,11 +17,14 @@ One epoch, ``UavNode.step(fix, neighbours, now)``:
    (p^(t-1) under the published rules): omega_ij, F_i(t).
    With ``select_unflagged``, steps 2 and 3 swap: trust checks every fresh message, then the top
    n go to unflagged neighbours first.
-4. Refinement (Algorithm 1) with the prior of step 1 and the weights of step 3.
+4. Refinement (Algorithm 1) with the prior of step 1 and the weights of step 3. With
+   ``outage_window`` and no fix, the outage smoother (fg_refine.outage) instead: the last epochs
+   of the outage solved again as one trajectory with this epoch's ranges added.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
@@ -33,7 +36,8 @@ from .config import NodeConfig
 from .errors import FgRefineError
 from .links import select_neighbours
 from .multilat import multilaterate
-from .refine import check_neighbours, refine_uav
+from .outage import OutageEpoch, smooth
+from .refine import check_neighbours, inflate_neighbours, refine_uav
 from .trust import TrustTracker
 from .types import NeighbourId, Prior, RefinedState, Velocity
 
@@ -121,6 +125,8 @@ class UavNode:
         self._last_now: float | None = None
         # (p, v) and its 6 x 6 covariance for motion_model = "constant_velocity"
         self._motion: tuple[np.ndarray, np.ndarray] | None = None
+        # outage_window: (state before the epoch, OutageEpoch) of the current outage's epochs
+        self._outage: deque = deque(maxlen=max(config.outage_window, 1))
 
     @property
     def velocity(self) -> Velocity | None:
@@ -258,6 +264,9 @@ class UavNode:
                       if cfg.motion_model == "constant_velocity" else None)
         else:
             prior, mode, state6 = self._prior(fix, dt, velocity)
+        smoothing = cfg.outage_window > 0 and mode == "loss"
+        if not smoothing:
+            self._outage.clear()
         budget = max(len(items), 1) if cfg.select_unflagged else cfg.max_neighbours
         selected = select_neighbours(
             items, budget, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
@@ -269,6 +278,10 @@ class UavNode:
                                            ** 2 * np.eye(3))
                         if nb.covariance is not None and nb.stamp is not None else nb
                         for nb in selected]
+        if not selected and smoothing:
+            state = self._smooth(prior, (), dt, velocity)
+            self._remember(state, state6)
+            return NodeStep(state, {}, frozenset(), prior, mode, (), ())
         if not selected:
             if cfg.no_neighbour_rule == "fix_or_previous":
                 kept = fix if fix is not None else self._state
@@ -292,10 +305,31 @@ class UavNode:
             selected = selected[:cfg.max_neighbours]
         weights = {nb.id: update.weights[nb.id] for nb in selected}
         weighted = [nb.with_weight(weights[nb.id]) for nb in selected]
-        state = refine_uav(prior, weighted, cfg.refine)
+        if smoothing:
+            state = self._smooth(prior, weighted, dt, velocity)
+        else:
+            state = refine_uav(prior, weighted, cfg.refine)
         self._remember(state, state6)
         return NodeStep(state, weights, update.flagged, prior, mode,
                         tuple(nb.id for nb in selected), checked)
+
+    def _smooth(self, prior: Prior, weighted, dt_s, velocity) -> RefinedState:
+        """``outage_window``: this epoch joins the outage window and the window is solved
+        (fg_refine.outage). The ranges enter as refine_uav would use them this epoch (inflated
+        on the line of sight from this epoch's prior)."""
+        cfg = self.config
+        dt = cfg.default_dt_s if dt_s is None else dt_s
+        if velocity is not None:
+            inc, inc_cov = velocity.velocity * dt, dt * dt * velocity.covariance
+        else:
+            inc, inc_cov = np.zeros(3), (cfg.outage_speed_mps * dt) ** 2 * np.eye(3)
+        active = [nb for nb in weighted if nb.weight > 0.0]
+        if cfg.refine.neighbour_uncertainty == "inflate":
+            active = inflate_neighbours(prior.position, active, cfg.refine.unreported_variance_m2)
+        self._outage.append((self._state, OutageEpoch(inc, inc_cov, tuple(active))))
+        window = list(self._outage)
+        start = [before.position for before, _ in window] + [prior.position]
+        return smooth(window[0][0], [ep for _, ep in window], start, cfg.refine)
 
     def _remember(self, state: RefinedState, state6) -> None:
         """Keep the refined state; with ``constant_velocity`` carry its news to the velocity."""

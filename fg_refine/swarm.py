@@ -9,6 +9,7 @@ store, so memory grows with the pairs that were ever checked, not with B^2.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ from .batch import BatchProblems, solve_batch
 from .config import NodeConfig
 from .errors import FgRefineError
 from .node import fuse_with_prediction
+from .outage import smooth_batch
 from .trust import mean_flags, signed_residual
 
 __all__ = ["Candidates", "SwarmStep", "SwarmNodes", "MODE_CODES"]
@@ -137,6 +139,10 @@ class SwarmNodes:
         self.motion = (motion.initial_motion(self.position, self.covariance,
                                              config.speed_sigma_mps)
                        if config.motion_model == "constant_velocity" else None)
+        # outage_window: consecutive epochs without a fix per row, and per epoch (the last
+        # outage_window of them) every row's state before it, motion into it and ranges used
+        self.outage_length = np.zeros(b, dtype=np.int64)
+        self._records: deque = deque(maxlen=max(config.outage_window, 1))
 
     def _predict(self, dt_s, speed_mps, velocity, velocity_cov):
         """UavNode.predict for all rows: a random walk, or v dt with dt^2 Sigma_v."""
@@ -298,10 +304,10 @@ class SwarmNodes:
                     flagged |= sel_valid & mean_flags(mbar, scale, tc)
             else:
                 flagged = sel_valid & (sbar < tc.s_min)
-            weight = np.where(flagged, 0.0, sel_q * sbar)
+            weight = np.where(flagged, 0.0, 1.0 if tc.weight_rule == "gate" else sel_q * sbar)
         else:
             flagged = np.zeros(sel_ids.shape, dtype=bool)
-            weight = sel_q.copy()
+            weight = np.ones(sel_q.shape) if tc.weight_rule == "gate" else sel_q.copy()
         weight = np.where(sel_valid, weight, 0.0)
         checked, checked_flagged = sel_ids, flagged
         if cfg.select_unflagged:
@@ -331,6 +337,12 @@ class SwarmNodes:
             if sel_cov is not None:
                 extra = np.where(has_cov, _los_variance(prior_pos, sel_pos, sel_cov), extra)
             solve_sigma = np.sqrt(solve_sigma**2 + np.maximum(extra, 0.0))
+        smoothed = np.zeros(b, dtype=bool)
+        if cfg.outage_window:
+            smoothed = self._outage_step(fix_available, dt, velocity, velocity_cov, prior_pos,
+                                         sel_pos, sel_range, solve_sigma, weight, position,
+                                         covariance, iterations, converged, n_used)
+            solve = solve[~smoothed[solve]]
         if solve.size:
             res = solve_batch(BatchProblems(prior_pos[solve], prior_cov[solve], sel_pos[solve],
                                             sel_range[solve], solve_sigma[solve],
@@ -340,7 +352,7 @@ class SwarmNodes:
             iterations[solve] = res.iterations
             converged[solve] = res.converged
             n_used[solve] = res.used.sum(axis=1)
-        lonely = np.flatnonzero(~has_nb)
+        lonely = np.flatnonzero(~has_nb & ~smoothed)
         if lonely.size:
             if cfg.no_neighbour_rule == "fix_or_previous":
                 fa = fix_available[lonely]
@@ -356,3 +368,46 @@ class SwarmNodes:
             self.motion = motion.condition_on_position(*state6, position, covariance)
         return SwarmStep(position.copy(), covariance.copy(), mode, sel_ids, weight, flagged,
                          n_used, iterations, converged, checked, checked_flagged)
+
+    def _outage_step(self, fix_available, dt_s, velocity, velocity_cov, prior_pos, sel_pos,
+                     sel_range, solve_sigma, weight, position, covariance, iterations,
+                     converged, n_used) -> np.ndarray:
+        """``outage_window``: record this epoch and solve the window of every row without a
+        fix (UavNode._smooth), writing into the output arrays; returns those rows' mask."""
+        cfg = self.config
+        b = self.position.shape[0]
+        dt = cfg.default_dt_s if dt_s is None else dt_s
+        if velocity is not None:
+            inc, inc_cov = velocity * dt, dt * dt * np.asarray(velocity_cov, dtype=float)
+        else:
+            inc = np.zeros((b, 3))
+            inc_cov = np.broadcast_to((cfg.outage_speed_mps * dt) ** 2 * np.eye(3), (b, 3, 3))
+        self._records.append((self.position, self.covariance, inc, inc_cov, sel_pos, sel_range,
+                              solve_sigma, weight))
+        missing = ~fix_available
+        self.outage_length = np.where(missing, self.outage_length + 1, 0)
+        span = np.minimum(self.outage_length, len(self._records))
+        for length in np.unique(span[missing]):
+            rows = np.flatnonzero(missing & (span == length))
+            window = list(self._records)[-length:]
+            width = max(rec[4].shape[1] for rec in window)
+
+            def padded(arr, fill, rows=rows, width=width):
+                out = np.full((rows.size, width) + arr.shape[2:], fill, dtype=float)
+                out[:, :arr.shape[1]] = arr[rows]
+                return out
+
+            pos, cov, its, conv = smooth_batch(
+                window[0][0][rows], window[0][1][rows],
+                np.stack([rec[2][rows] for rec in window], axis=1),
+                np.stack([rec[3][rows] for rec in window], axis=1),
+                np.stack([padded(rec[4], 0.0) for rec in window], axis=1),
+                np.stack([padded(rec[5], 0.0) for rec in window], axis=1),
+                np.stack([padded(rec[6], 1.0) for rec in window], axis=1),
+                np.stack([padded(rec[7], 0.0) for rec in window], axis=1),
+                np.stack([rec[0][rows] for rec in window] + [prior_pos[rows]], axis=1),
+                cfg.refine)
+            position[rows], covariance[rows] = pos, cov
+            iterations[rows], converged[rows] = its, conv
+            n_used[rows] = (weight[rows] > 0.0).sum(axis=1)
+        return missing

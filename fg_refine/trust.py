@@ -173,6 +173,8 @@ class TrustTracker:
             if bad:
                 flagged.add(nb.id)
                 weights[nb.id] = 0.0
+            elif cfg.weight_rule == "gate":
+                weights[nb.id] = 1.0
             else:
                 weights[nb.id] = nb.weight * sbar
         return TrustUpdate(residuals, scores, smoothed, weights, frozenset(flagged), nis, mean)

@@ -82,6 +82,8 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
         trust = trust.replace(residual_scale=rf.residual_scale)
     if rf.trust_flag_rule:
         trust = trust.replace(flag_rule=rf.trust_flag_rule)
+    if rf.trust_weight_rule:
+        trust = trust.replace(weight_rule=rf.trust_weight_rule)
     for key, field_name in (("trust_lambda", "lam"), ("trust_eta", "eta"),
                             ("trust_initial", "initial"), ("trust_nis_eta", "nis_eta"),
                             ("trust_nis_limit", "nis_limit"),
@@ -113,9 +115,11 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
     if rf.motion_model:
         extra["motion_model"] = rf.motion_model
     for key in ("process_speed_mps", "neighbour_speed_mps", "speed_sigma_mps",
-                "accel_sigma_mps2", "gamma_boot"):
+                "accel_sigma_mps2", "gamma_boot", "outage_speed_mps"):
         if getattr(rf, key) >= 0:
             extra[key] = float(getattr(rf, key))
+    if rf.outage_window >= 0:
+        extra["outage_window"] = int(rf.outage_window)
     if extra.get("fuse_previous", base.fuse_previous):
         extra["default_dt_s"] = scenario.world.dt_s
     return base.replace(refine=refine, trust=trust, max_neighbours=links.max_neighbours,

@@ -239,7 +239,9 @@ class Refine:
       ``neighbour_speed_mps`` (m/s per axis), ``select_unflagged``, ``fuse_previous``
       ("true" or "false"), ``trust_reference`` ("fix" or "prior"), ``motion_model``
       ("random_walk" or "constant_velocity"), ``speed_sigma_mps`` (m/s),
-      ``accel_sigma_mps2`` (m/s^2).
+      ``accel_sigma_mps2`` (m/s^2), ``outage_window`` (epochs, >= 0; 0 for off),
+      ``outage_speed_mps`` (m/s);
+    - TrustConfig again: ``trust_weight_rule`` (weight_rule: "quality_score" or "gate").
 
     Values out of an option's own range are refused by fg_refine when the node is made."""
 
@@ -269,6 +271,9 @@ class Refine:
     trust_mean_limit: float = -1.0
     trust_mean_floor_m: float = -1.0
     fusion: str = ""
+    outage_window: int = -1
+    outage_speed_mps: float = -1.0
+    trust_weight_rule: str = ""
 
     def __post_init__(self) -> None:
         from fg_refine.config import (
@@ -278,6 +283,7 @@ class Refine:
             MOTION_MODELS,
             NEIGHBOUR_UNCERTAINTY,
             RESIDUAL_SCALES,
+            WEIGHT_RULES,
         )
 
         _check(isinstance(self.unreported_variance_m2, float | int)
@@ -290,7 +296,8 @@ class Refine:
                           ("trust_nis_limit", math.inf), ("loss_speed_mps", math.inf),
                           ("process_speed_mps", math.inf), ("neighbour_speed_mps", math.inf),
                           ("speed_sigma_mps", math.inf), ("accel_sigma_mps2", math.inf),
-                          ("trust_mean_limit", math.inf), ("trust_mean_floor_m", math.inf)):
+                          ("trust_mean_limit", math.inf), ("trust_mean_floor_m", math.inf),
+                          ("outage_speed_mps", math.inf)):
             value = getattr(self, key)
             ok = isinstance(value, float | int) and not isinstance(value, bool) and (
                 value == -1.0 or 0.0 <= value <= high)
@@ -298,6 +305,9 @@ class Refine:
         _check(isinstance(self.gamma_boot, float | int) and not isinstance(self.gamma_boot, bool)
                and (self.gamma_boot >= 1.0 or self.gamma_boot == -1.0), "refine.gamma_boot",
                self.gamma_boot, ">= 1 (or left out for the preset's)")
+        _check(isinstance(self.outage_window, int) and not isinstance(self.outage_window, bool)
+               and self.outage_window >= -1, "refine.outage_window", self.outage_window,
+               "an integer >= 0 (or left out for the preset's)")
         _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
         _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
         for key, options in (("kernel", KERNELS), ("neighbour_uncertainty", NEIGHBOUR_UNCERTAINTY),
@@ -308,6 +318,7 @@ class Refine:
                              ("trust_reference", ("fix", "prior")),
                              ("motion_model", MOTION_MODELS),
                              ("fusion", FUSIONS),
+                             ("trust_weight_rule", WEIGHT_RULES),
                              ("loss_prior", ("scale", "motion"))):
             value = getattr(self, key)
             _check(value == "" or value in options, f"refine.{key}", value,

@@ -117,7 +117,10 @@ def test_swarm_nodes_match_uav_nodes_over_epochs():
             fr.NodeConfig(trust_reference="prior", process_speed_mps=0.7,
                           neighbour_speed_mps=1.5, loss_prior="scale"),
             fr.NodeConfig(motion_model="constant_velocity", accel_sigma_mps2=0.8,
-                          trust=fr.TrustConfig(mean_limit=0.7))):
+                          trust=fr.TrustConfig(mean_limit=0.7)),
+            fr.NodeConfig(outage_window=2, outage_speed_mps=3.0),
+            fr.NodeConfig(outage_window=4, trust=fr.TrustConfig(weight_rule="gate"),
+                          refine=fr.RefineConfig(kernel="huber"))):
         truth = rng.uniform(0, 40, (b, 3))
         init_cov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
         init = truth + rng.normal(0, 2, (b, 3))
