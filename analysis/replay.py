@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+import fg_refine as fr
 import sim
 from sim import realdata as rd
 
@@ -31,10 +32,14 @@ SUMMARY_COLUMNS = ["trial", "preset", "attack", "runs", "local_mean", "refined_m
                    "refined_p95", "honest_flag_rate", "honest_flag_rate_max"]
 
 
-#: The per-axis speed bound (m/s) assumed for the MURP vehicles: a round figure above their flight
-#: envelope (they stay below 0.5 m/s), a platform parameter as a user would set it for their own
-#: vehicles; docs/real-data.md shows the sweep over it (tuned on these trials).
-MURP_SPEED_LIMIT_MPS = 1.0
+#: The per-axis speed bound (m/s) assumed for the MURP vehicles: their flight envelope (they stay
+#: below 0.5 m/s), a platform parameter as a user would set it for their own vehicles;
+#: docs/real-data.md shows the sweep over it (tuned on these trials: 0.5 is its best point with
+#: the default preset of 2026-12-15, 1.0 was with the one before).
+MURP_SPEED_LIMIT_MPS = 0.5
+
+#: The per-axis speed limit (m/s) of the published world, for which the default's speeds are set.
+PUBLISHED_SPEED_LIMIT_MPS = sim.Scenario.paper().motion.speed_clip_mps
 
 
 def murp_scenario(epochs: int, preset: str, fix_sigma_m: float = 1.0, spoofer: bool = False,
@@ -44,14 +49,18 @@ def murp_scenario(epochs: int, preset: str, fix_sigma_m: float = 1.0, spoofer: b
     covariance, no cold start, no loss; with ``spoofer`` one vehicle (drawn per seed) broadcasts
     truth + U(-spoof_box_m, spoof_box_m) per axis (room scale) and runs no estimator.
 
-    The default preset's motion speeds are set for the published world's 3 m/s per-axis limit
-    (process and neighbour 2 m/s, loss 6 m/s); here they keep those ratios to
-    ``speed_limit_mps`` (2/3, 2/3 and 2 times it). The paper preset has no such speeds."""
+    The default preset's speeds (process, message age, loss, the velocity prior and the white
+    acceleration) are set for the published world's 3 m/s per-axis limit
+    (PUBLISHED_SPEED_LIMIT_MPS); here each keeps its ratio to ``speed_limit_mps``. The paper
+    preset has no such speeds."""
     refine: dict = {"preset": preset}
     if preset == "default":
-        refine.update(process_speed_mps=2.0 / 3.0 * speed_limit_mps,
-                      neighbour_speed_mps=2.0 / 3.0 * speed_limit_mps,
-                      loss_speed_mps=2.0 * speed_limit_mps)
+        base, ratio = fr.NodeConfig(), speed_limit_mps / PUBLISHED_SPEED_LIMIT_MPS
+        refine.update(process_speed_mps=base.process_speed_mps * ratio,
+                      neighbour_speed_mps=base.neighbour_speed_mps * ratio,
+                      loss_speed_mps=base.loss_speed_mps * ratio,
+                      speed_sigma_mps=base.speed_sigma_mps * ratio,
+                      accel_sigma_mps2=base.accel_sigma_mps2 * ratio)
     return sim.Scenario.paper().with_(
         world={"n_uavs": n_vehicles, "epochs": epochs, "dt_s": 1.0},
         fixes={"scale_min_m": fix_sigma_m, "scale_max_m": fix_sigma_m, "vertical_factor": 1.0,

@@ -228,7 +228,7 @@ class TrustConfig(_Validated):
     nis_limit: float = 2.5
     mean_limit: float = 0.8
     mean_floor_m: float = 2.0
-    weight_rule: str = "quality_score"
+    weight_rule: str = "gate"
 
     def __post_init__(self) -> None:
         v.choice("TrustConfig.weight_rule", self.weight_rule, WEIGHT_RULES)
@@ -286,8 +286,17 @@ class NodeConfig(_Validated):
         K = P (P + Sigma~)^-1, prior mean p^(t-1) + K (p~ - p^(t-1)), covariance (I - K) P.
     process_speed_mps : the random walk's speed per axis for ``fuse_previous`` (m/s, > 0).
     neighbour_speed_mps : a reported covariance is grown by (neighbour_speed_mps age)^2 I, age
-        = now - the message's stamp (s), for the motion of the neighbour since it wrote the
-        message (m/s per axis, >= 0; 0: the report as it is, the published rule).
+        = now - the message's stamp (s) (m/s per axis, >= 0; 0: the report as it is, the
+        published rule). It stands for more than the neighbour's motion since it wrote the
+        message (2 m/s would cover that in the published world): for the correlation of its
+        filtered error with the reports heard before, and as a floor under what it claims, so
+        that a small claimed covariance buys no weight. The default's 10 m/s was set by
+        measurement (docs/methods.md), against the ANEES band and the range attacks.
+    neighbour_covariance_scale : kappa >= 1; a reported covariance is taken as kappa Sigma_j
+        (before the age growth). A neighbour's filtered error is correlated from epoch to epoch
+        (coefficient rho), so a node that ranges to it every epoch averages that error down by
+        only (1 - rho) / (1 + rho) of what independent errors would give: kappa =
+        (1 + rho) / (1 - rho) counts it once. 1: the report as it is (published).
     trust_reference : where Algorithm 3 measures residuals: ``fix`` (published: the fix as
         reported, else the previous refined position with this epoch's prior covariance) or
         ``prior`` (this epoch's prior, after Algorithm 2 and ``fuse_previous``).
@@ -300,7 +309,8 @@ class NodeConfig(_Validated):
         position updates v through its correlation with p. Needs ``fuse_previous`` and the
         ``motion`` loss prior and the ``prior`` no-neighbour rule.
     speed_sigma_mps : the velocity's standard deviation (m/s per axis, > 0) before the node has
-        seen any motion (``constant_velocity``): the swarm's spread of speeds.
+        seen any motion (``constant_velocity``): the swarm's spread of speeds, or wider (the
+        default's 2 m/s is twice the published world's spread; measured, docs/methods.md).
     accel_sigma_mps2 : the white acceleration (m/s^2 per axis, > 0) of ``constant_velocity``.
     select_unflagged : False (published): selection keeps the best n links and trust checks
         those n. True: trust checks every fresh message of good enough quality, and the budget n
@@ -333,11 +343,12 @@ class NodeConfig(_Validated):
     default_dt_s: float = 1.0
     select_unflagged: bool = True
     fuse_previous: bool = True
-    process_speed_mps: float = 2.0
-    neighbour_speed_mps: float = 2.0
+    process_speed_mps: float = 1.95
+    neighbour_speed_mps: float = 10.0
+    neighbour_covariance_scale: float = 1.0
     trust_reference: str = "fix"
-    motion_model: str = "random_walk"
-    speed_sigma_mps: float = 1.0
+    motion_model: str = "constant_velocity"
+    speed_sigma_mps: float = 2.0
     accel_sigma_mps2: float = 0.5
     outage_window: int = 0
     outage_speed_mps: float = 4.0
@@ -365,6 +376,8 @@ class NodeConfig(_Validated):
                     f"NodeConfig.{name} must be a bool, got {getattr(self, name)!r}")
         v.real("NodeConfig.process_speed_mps", self.process_speed_mps, low=0.0, low_open=True)
         v.real("NodeConfig.neighbour_speed_mps", self.neighbour_speed_mps, low=0.0)
+        v.real("NodeConfig.neighbour_covariance_scale", self.neighbour_covariance_scale,
+               low=1.0)
         v.choice("NodeConfig.trust_reference", self.trust_reference, ("fix", "prior"))
         v.choice("NodeConfig.motion_model", self.motion_model, MOTION_MODELS)
         v.real("NodeConfig.speed_sigma_mps", self.speed_sigma_mps, low=0.0, low_open=True)
@@ -376,7 +389,8 @@ class NodeConfig(_Validated):
                                 "fuse_previous=True, loss_prior='motion' and "
                                 "no_neighbour_rule='prior', got "
                                 f"{self.fuse_previous!r}, {self.loss_prior!r}, "
-                                f"{self.no_neighbour_rule!r}")
+                                f"{self.no_neighbour_rule!r} (motion_model='random_walk' "
+                                "allows the others)")
         v.integer("NodeConfig.outage_window", self.outage_window, low=0)
         v.real("NodeConfig.outage_speed_mps", self.outage_speed_mps, low=0.0, low_open=True)
         rc = self.refine

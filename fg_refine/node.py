@@ -271,6 +271,11 @@ class UavNode:
         selected = select_neighbours(
             items, budget, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
         )
+        kappa = cfg.neighbour_covariance_scale
+        if kappa != 1.0:
+            # a report's error is correlated with the ones heard before (see NodeConfig)
+            selected = [nb.with_covariance(kappa * nb.covariance)
+                        if nb.covariance is not None else nb for nb in selected]
         if cfg.neighbour_speed_mps > 0.0 and now is not None:
             # a report is as old as its stamp: grow its covariance by the motion since
             speed = cfg.neighbour_speed_mps

@@ -249,6 +249,8 @@ class SwarmNodes:
             sel_cov = cand.covariance[rows, take]
             has_cov = sel_valid & np.isfinite(sel_cov[..., 0, 0])
             sel_cov = np.where(has_cov[..., None, None], sel_cov, 0.0)
+            if cfg.neighbour_covariance_scale != 1.0:
+                sel_cov = cfg.neighbour_covariance_scale * sel_cov
             if cfg.neighbour_speed_mps > 0.0 and now is not None:
                 age = np.where(np.isfinite(cand.stamp[rows, take]),
                                np.maximum(now - cand.stamp[rows, take], 0.0), 0.0)

@@ -115,7 +115,8 @@ def node_config(scenario: Scenario) -> fr.NodeConfig:
     if rf.motion_model:
         extra["motion_model"] = rf.motion_model
     for key in ("process_speed_mps", "neighbour_speed_mps", "speed_sigma_mps",
-                "accel_sigma_mps2", "gamma_boot", "outage_speed_mps"):
+                "accel_sigma_mps2", "gamma_boot", "outage_speed_mps",
+                "neighbour_covariance_scale"):
         if getattr(rf, key) >= 0:
             extra[key] = float(getattr(rf, key))
     if rf.outage_window >= 0:

@@ -240,7 +240,7 @@ class Refine:
       ("true" or "false"), ``trust_reference`` ("fix" or "prior"), ``motion_model``
       ("random_walk" or "constant_velocity"), ``speed_sigma_mps`` (m/s),
       ``accel_sigma_mps2`` (m/s^2), ``outage_window`` (epochs, >= 0; 0 for off),
-      ``outage_speed_mps`` (m/s);
+      ``outage_speed_mps`` (m/s), ``neighbour_covariance_scale`` (>= 1);
     - TrustConfig again: ``trust_weight_rule`` (weight_rule: "quality_score" or "gate").
 
     Values out of an option's own range are refused by fg_refine when the node is made."""
@@ -274,6 +274,7 @@ class Refine:
     outage_window: int = -1
     outage_speed_mps: float = -1.0
     trust_weight_rule: str = ""
+    neighbour_covariance_scale: float = -1.0
 
     def __post_init__(self) -> None:
         from fg_refine.config import (
@@ -308,6 +309,12 @@ class Refine:
         _check(isinstance(self.outage_window, int) and not isinstance(self.outage_window, bool)
                and self.outage_window >= -1, "refine.outage_window", self.outage_window,
                "an integer >= 0 (or left out for the preset's)")
+        _check(isinstance(self.neighbour_covariance_scale, float | int)
+               and not isinstance(self.neighbour_covariance_scale, bool)
+               and (self.neighbour_covariance_scale >= 1.0
+                    or self.neighbour_covariance_scale == -1.0),
+               "refine.neighbour_covariance_scale", self.neighbour_covariance_scale,
+               ">= 1 (or left out for the preset's)")
         _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
         _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
         for key, options in (("kernel", KERNELS), ("neighbour_uncertainty", NEIGHBOUR_UNCERTAINTY),

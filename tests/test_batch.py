@@ -115,11 +115,16 @@ def test_swarm_nodes_match_uav_nodes_over_epochs():
             trust=fr.TrustConfig(residual_scale="full", flag_rule="score")),
             fr.NodeConfig(max_neighbours=3, trust=fr.TrustConfig(nis_limit=1.5)),
             fr.NodeConfig(trust_reference="prior", process_speed_mps=0.7,
-                          neighbour_speed_mps=1.5, loss_prior="scale"),
+                          neighbour_speed_mps=1.5, loss_prior="scale",
+                          motion_model="random_walk"),
+            fr.NodeConfig(motion_model="random_walk",
+                          trust=fr.TrustConfig(weight_rule="quality_score")),
             fr.NodeConfig(motion_model="constant_velocity", accel_sigma_mps2=0.8,
                           trust=fr.TrustConfig(mean_limit=0.7)),
-            fr.NodeConfig(outage_window=2, outage_speed_mps=3.0),
+            fr.NodeConfig(outage_window=2, outage_speed_mps=3.0, motion_model="random_walk"),
+            fr.NodeConfig(neighbour_covariance_scale=4.0, neighbour_speed_mps=3.0),
             fr.NodeConfig(outage_window=4, trust=fr.TrustConfig(weight_rule="gate"),
+                          motion_model="random_walk",
                           refine=fr.RefineConfig(kernel="huber"))):
         truth = rng.uniform(0, 40, (b, 3))
         init_cov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)

@@ -18,7 +18,7 @@ def honest(truth_me, j, pos, sigma=0.3, q=0.8, rng=None, stamp=None):
 
 
 def test_loss_uses_previous_state_inflated_by_gamma_loss():
-    cfg = fr.NodeConfig(loss_prior="scale", gamma_loss=200.0)
+    cfg = fr.NodeConfig(loss_prior="scale", gamma_loss=200.0, motion_model="random_walk")
     node = fr.UavNode(cfg, initial=fr.Prior([1.0, 2.0, 3.0], COV))
     step = node.step(None, [])
     assert step.mode == "loss"
@@ -114,7 +114,8 @@ def test_stale_messages_are_dropped_and_budget_applies():
 
 def test_state_persists_between_steps():
     truth = np.array([1.0, 1.0, 1.0])
-    node = fr.UavNode(fr.NodeConfig(loss_prior="scale"), initial=fr.Prior(truth, COV))
+    node = fr.UavNode(fr.NodeConfig(loss_prior="scale", motion_model="random_walk"),
+                      initial=fr.Prior(truth, COV))
     nbs = [honest(truth, j, truth + d) for j, d in enumerate(np.eye(3) * 6)]
     first = node.step(fr.Prior(truth + 1.0, COV), nbs)
     assert node.state is first.state
@@ -124,7 +125,8 @@ def test_state_persists_between_steps():
 
 
 def test_motion_loss_prior_grows_additively_with_elapsed_time():
-    cfg = fr.NodeConfig(loss_prior="motion", loss_speed_mps=2.0, fuse_previous=False)
+    cfg = fr.NodeConfig(loss_prior="motion", loss_speed_mps=2.0, fuse_previous=False,
+                        motion_model="random_walk")
     node = fr.UavNode(cfg, initial=fr.Prior([1.0, 2.0, 3.0], COV))
     node.step(fr.Prior([1.0, 2.0, 3.0], COV), [], now=10.0)
     step = node.step(None, [], now=12.5)  # 2.5 s without a fix at 2 m/s per axis
@@ -159,7 +161,10 @@ def test_default_and_paper_presets_differ_only_where_documented():
     assert (d.loss_prior, d.select_unflagged, p.loss_prior, p.select_unflagged) == (
         "motion", True, "scale", False)
     assert (d.fuse_previous, d.neighbour_speed_mps, p.fuse_previous, p.neighbour_speed_mps) == (
-        True, 2.0, False, 0.0)
+        True, 10.0, False, 0.0)
+    assert (d.process_speed_mps, d.trust.weight_rule, p.trust.weight_rule) == (
+        1.95, "gate", "quality_score")
+    assert d.outage_window == p.outage_window == 0
     assert d.trust_reference == p.trust_reference == "fix"
     assert (d.trust.flag_rule, d.trust.residual_scale) == ("nis", "full")
     assert (p.trust.flag_rule, p.trust.residual_scale) == ("score", "range")
@@ -172,7 +177,8 @@ def test_default_and_paper_presets_differ_only_where_documented():
 def test_fuse_previous_is_a_kalman_update_by_hand():
     # previous state 0 with covariance I; 1 s at 2 m/s per axis: P = I + 4 I = 5 I.
     # fix at (6, 0, 0) with covariance 5 I: K = 1/2, prior (3, 0, 0), covariance 2.5 I.
-    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0, gamma_boot=50.0)
+    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0, gamma_boot=50.0,
+                        motion_model="random_walk")
     node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
     prior, mode = node.bootstrap_prior(fr.Prior([6.0, 0.0, 0.0], 5.0 * np.eye(3)), dt_s=1.0)
     assert mode == "fix"
@@ -210,8 +216,25 @@ def test_neighbour_speed_grows_reported_covariance_with_message_age():
     np.testing.assert_allclose(got.position, want.position, atol=1e-12)
 
 
+def test_neighbour_covariance_scale_multiplies_before_the_age_growth():
+    truth = np.zeros(3)
+    cfg = fr.NodeConfig(neighbour_speed_mps=1.5, neighbour_covariance_scale=3.0,
+                        refine=fr.RefineConfig(), trust=fr.TrustConfig(enabled=False))
+    cov = np.diag([1.0, 2.0, 3.0])
+    nb = fr.Neighbour(1, [5.0, 1.0, 0], 5.0, 0.5, 1.0, covariance=cov, stamp=9.0)
+    prior = fr.Prior(truth, np.eye(3))
+    got = fr.UavNode(cfg).step(prior, [nb], now=10.0).state
+    # kappa Sigma_j + (1.5 m/s * 1 s)^2 I, the same as reporting that covariance
+    want = fr.refine_uav(prior, [nb.with_covariance(3.0 * cov + 2.25 * np.eye(3))])
+    np.testing.assert_allclose(got.covariance, want.covariance, atol=1e-12)
+    np.testing.assert_allclose(got.position, want.position, atol=1e-12)
+    with pytest.raises(fr.FgRefineError, match="neighbour_covariance_scale"):
+        fr.NodeConfig(neighbour_covariance_scale=0.5)
+
+
 def test_velocity_replaces_the_random_walk_by_hand():
-    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0, loss_prior="motion")
+    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0, loss_prior="motion",
+                        motion_model="random_walk")
     node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
     vel = fr.Velocity([1.0, -2.0, 0.5], 0.04 * np.eye(3))
     # a lost fix, 2 s: (0 + 2 v, I + 4 * 0.04 I)
@@ -299,7 +322,8 @@ def test_constant_velocity_learns_the_velocity():
     rng = np.random.default_rng(11)
     cv = fr.UavNode(fr.NodeConfig(**{**CV, "accel_sigma_mps2": 0.05}),
                     initial=fr.Prior(np.zeros(3), np.eye(3)))
-    rw = fr.UavNode(fr.NodeConfig(), initial=fr.Prior(np.zeros(3), np.eye(3)))
+    rw = fr.UavNode(fr.NodeConfig(motion_model="random_walk"),
+                    initial=fr.Prior(np.zeros(3), np.eye(3)))
     errs_cv, errs_rw = [], []
     for t in range(1, 61):
         truth = v * t

@@ -117,7 +117,8 @@ def test_the_node_solves_the_last_window_epochs_from_its_own_earlier_state():
     anchored at the node's own state of epoch 1 (rebuilt here from the node's outputs)."""
     refine = fr.RefineConfig(neighbour_uncertainty="exact")
     config = fr.NodeConfig(outage_window=2, outage_speed_mps=3.0, refine=refine,
-                           trust=fr.TrustConfig(enabled=False))
+                           motion_model="random_walk",
+                           trust=fr.TrustConfig(enabled=False, weight_rule="quality_score"))
     rng = np.random.default_rng(11)
     initial = fr.Prior([20.0, 20.0, 20.0], np.diag([4.0, 4.0, 9.0]))
     node = fr.UavNode(config, initial=initial)
@@ -181,6 +182,7 @@ def test_gate_weights_are_one_unless_flagged():
 
 def test_scenario_keys_reach_the_node_and_backends_agree():
     s = sim.Scenario.from_dict({"refine": {"preset": "default", "outage_window": 3,
+                                           "motion_model": "random_walk",
                                            "outage_speed_mps": 3.5,
                                            "trust_weight_rule": "gate"},
                                 "fixes": {"cohort_size": 3, "cohort_epochs": 6,

@@ -61,7 +61,7 @@ def test_trust_memory_persists_for_absent_neighbours_and_can_be_forgotten():
 
 
 def test_no_trust_arm_weights_are_link_quality():
-    tracker = fr.TrustTracker(fr.TrustConfig(enabled=False))
+    tracker = fr.TrustTracker(fr.TrustConfig(enabled=False, weight_rule="quality_score"))
     for _ in range(20):
         out = tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 30.0, weight=0.3)])
     assert out.weights[1] == 0.3 and out.flagged == frozenset() and out.smoothed[1] == 1.0
@@ -138,7 +138,8 @@ def test_full_residual_scale_counts_both_uncertainties():
 
 
 def test_nis_rule_by_hand_and_recovery():
-    cfg = fr.TrustConfig(flag_rule="nis", nis_eta=0.5, nis_limit=3.0, residual_scale="range")
+    cfg = fr.TrustConfig(flag_rule="nis", nis_eta=0.5, nis_limit=3.0, residual_scale="range",
+                         weight_rule="quality_score")
     tracker = fr.TrustTracker(cfg)
     # range sigma 1 m, reference at the origin, neighbour at 10 m: eps = |10 - r|
     out = tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 13.0, sigma=1.0)])
