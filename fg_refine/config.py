@@ -349,7 +349,7 @@ class NodeConfig(_Validated):
     trust_reference: str = "fix"
     motion_model: str = "constant_velocity"
     speed_sigma_mps: float = 2.0
-    accel_sigma_mps2: float = 0.5
+    accel_sigma_mps2: float = 0.49
     outage_window: int = 0
     outage_speed_mps: float = 4.0
 
