@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .batch import _kernel
 from .config import COST_RTOL, MAX_HALVINGS, RefineConfig
 from .errors import FgRefineError
 from .types import Neighbour, RefinedState
@@ -185,12 +186,6 @@ def _last_block(inv: np.ndarray) -> np.ndarray:
     """The (t, t) 3 x 3 block of (G, D, D) inverses, symmetrised."""
     c = inv[:, -3:, -3:]
     return 0.5 * (c + np.swapaxes(c, 1, 2))
-
-
-def _kernel(e: np.ndarray, config: RefineConfig):
-    from .batch import _kernel as kernel
-
-    return kernel(e, config)
 
 
 class _Windows:

@@ -388,10 +388,11 @@ class SwarmNodes:
                               solve_sigma, weight))
         missing = ~fix_available
         self.outage_length = np.where(missing, self.outage_length + 1, 0)
-        span = np.minimum(self.outage_length, len(self._records))
+        records = list(self._records)
+        span = np.minimum(self.outage_length, len(records))
         for length in np.unique(span[missing]):
             rows = np.flatnonzero(missing & (span == length))
-            window = list(self._records)[-length:]
+            window = records[-length:]
             width = max(rec[4].shape[1] for rec in window)
 
             def padded(arr, fill, rows=rows, width=width):

@@ -11,7 +11,8 @@ the previous refined position):
     j in F_i(t)  iff  nbar_ij > nis_limit                          flagged (``nis`` rule)
     mbar_ij = eta_n mbar_ij(t-1) + (1 - eta_n) e_ij                smoothed signed residual,
     j in F_i(t)  iff  |mbar_ij| > mean_limit  (also, ``nis`` rule)   e and b in FLAG_RULES
-    omega_ij = q_ij sbar_ij,  and 0 for j in F_i(t)                influence weight
+    omega_ij = q_ij sbar_ij,  and 0 for j in F_i(t)                influence weight (published;
+    omega_ij = 1,             and 0 for j in F_i(t)                 ``weight_rule = "gate"``)
 """
 
 from __future__ import annotations

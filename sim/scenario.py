@@ -303,18 +303,14 @@ class Refine:
             ok = isinstance(value, float | int) and not isinstance(value, bool) and (
                 value == -1.0 or 0.0 <= value <= high)
             _check(ok, f"refine.{key}", value, f"in [0, {high}] (or left out for the preset's)")
-        _check(isinstance(self.gamma_boot, float | int) and not isinstance(self.gamma_boot, bool)
-               and (self.gamma_boot >= 1.0 or self.gamma_boot == -1.0), "refine.gamma_boot",
-               self.gamma_boot, ">= 1 (or left out for the preset's)")
+        for key in ("gamma_boot", "neighbour_covariance_scale"):
+            value = getattr(self, key)
+            _check(isinstance(value, float | int) and not isinstance(value, bool)
+                   and (value >= 1.0 or value == -1.0), f"refine.{key}", value,
+                   ">= 1 (or left out for the preset's)")
         _check(isinstance(self.outage_window, int) and not isinstance(self.outage_window, bool)
                and self.outage_window >= -1, "refine.outage_window", self.outage_window,
                "an integer >= 0 (or left out for the preset's)")
-        _check(isinstance(self.neighbour_covariance_scale, float | int)
-               and not isinstance(self.neighbour_covariance_scale, bool)
-               and (self.neighbour_covariance_scale >= 1.0
-                    or self.neighbour_covariance_scale == -1.0),
-               "refine.neighbour_covariance_scale", self.neighbour_covariance_scale,
-               ">= 1 (or left out for the preset's)")
         _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
         _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
         for key, options in (("kernel", KERNELS), ("neighbour_uncertainty", NEIGHBOUR_UNCERTAINTY),
