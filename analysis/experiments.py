@@ -301,8 +301,8 @@ def _sweep_plan(scenario, runs, seed, fractions) -> _Plan:
     scenario = _base(scenario)
     fracs = _fractions(fractions)
     seeds = run_seeds(seed, runs)
-    parts = [(f"{f!r}/{arm}", scenario.with_(adversary={"fraction": f},
-                                             refine={"trust": arm == "trust"}))
+    parts = [(f"{f!r}/{arm}", scenario.with_(adversary={"fraction": f}).with_trust(
+                  arm == "trust"))
              for f in fracs for arm in ARMS]
 
     def assemble(finals: dict[str, pd.DataFrame]) -> SweepResult:

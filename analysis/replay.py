@@ -13,6 +13,7 @@ flagged them; beacons on Plaza), honest_flag_rate_max (the worst receiving vehic
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -49,18 +50,17 @@ def murp_scenario(epochs: int, preset: str, fix_sigma_m: float = 1.0, spoofer: b
     covariance, no cold start, no loss; with ``spoofer`` one vehicle (drawn per seed) broadcasts
     truth + U(-spoof_box_m, spoof_box_m) per axis (room scale) and runs no estimator.
 
-    The default preset's speeds (process, message age, loss, the velocity prior and the white
-    acceleration) are set for the published world's 3 m/s per-axis limit
+    The default preset's speeds (message age, and its motion model's: the velocity prior and
+    the white acceleration) are set for the published world's 3 m/s per-axis limit
     (PUBLISHED_SPEED_LIMIT_MPS); here each keeps its ratio to ``speed_limit_mps``. The paper
     preset has no such speeds."""
     refine: dict = {"preset": preset}
     if preset == "default":
         base, ratio = fr.NodeConfig(), speed_limit_mps / PUBLISHED_SPEED_LIMIT_MPS
-        refine.update(process_speed_mps=base.process_speed_mps * ratio,
-                      neighbour_speed_mps=base.neighbour_speed_mps * ratio,
-                      loss_speed_mps=base.loss_speed_mps * ratio,
-                      speed_sigma_mps=base.speed_sigma_mps * ratio,
-                      accel_sigma_mps2=base.accel_sigma_mps2 * ratio)
+        refine["neighbour_speed_mps"] = base.neighbour_speed_mps * ratio
+        for f in dataclasses.fields(base.motion):  # the motion model's speeds and acceleration
+            if f.name != "default_dt_s":
+                refine[f.name] = getattr(base.motion, f.name) * ratio
     return sim.Scenario.paper().with_(
         world={"n_uavs": n_vehicles, "epochs": epochs, "dt_s": 1.0},
         fixes={"scale_min_m": fix_sigma_m, "scale_max_m": fix_sigma_m, "vertical_factor": 1.0,

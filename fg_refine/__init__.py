@@ -15,7 +15,17 @@ times seconds.
 
 from . import motion
 from .batch import refine_batch
-from .config import COVARIANCE_RULES, KERNELS, MOTION_MODELS, NodeConfig, RefineConfig, TrustConfig
+from .config import (
+    COVARIANCE_RULES,
+    KERNELS,
+    MOTION_MODELS,
+    ConstantVelocity,
+    NodeConfig,
+    RandomWalk,
+    RefineConfig,
+    Static,
+    TrustConfig,
+)
 from .errors import FgRefineError
 from .links import (
     PrrWindow,
@@ -24,8 +34,9 @@ from .links import (
     rssi_quality,
     select_neighbours,
 )
+from .motion import fuse_with_prediction
 from .multilat import multilaterate
-from .node import MODES, NodeStep, UavNode, fuse_with_prediction
+from .node import MODES, Candidates, NodeStep, SwarmNodes, SwarmStep, UavNode
 from .refine import refine_uav
 from .trust import TrustTracker, TrustUpdate
 from .types import Neighbour, NeighbourId, Prior, RefinedState, Velocity
@@ -37,6 +48,8 @@ __all__ = [
     "KERNELS",
     "MODES",
     "MOTION_MODELS",
+    "Candidates",
+    "ConstantVelocity",
     "FgRefineError",
     "Neighbour",
     "NeighbourId",
@@ -44,8 +57,12 @@ __all__ = [
     "NodeStep",
     "Prior",
     "PrrWindow",
+    "RandomWalk",
     "RefineConfig",
     "RefinedState",
+    "Static",
+    "SwarmNodes",
+    "SwarmStep",
     "TrustConfig",
     "TrustTracker",
     "TrustUpdate",

@@ -98,3 +98,10 @@ def choice(name: str, value: Any, options: tuple[str, ...]) -> str:
     if value not in options:
         raise FgRefineError(f"{name} must be one of {', '.join(options)}; got {value!r}")
     return value
+
+
+def boolean(name: str, value: Any) -> bool:
+    """A bool (numpy's too); 0, 1 and strings are refused."""
+    if not isinstance(value, bool | np.bool_):
+        raise FgRefineError(f"{name} must be a bool, got {value!r}")
+    return bool(value)

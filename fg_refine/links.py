@@ -19,10 +19,11 @@ import math
 from collections import deque
 from collections.abc import Iterable
 
+import numpy as np
+
 from . import _validation as v
 from .errors import FgRefineError
-from .refine import check_neighbours
-from .types import Neighbour
+from .types import Neighbour, check_neighbours
 
 __all__ = [
     "rssi_quality",
@@ -30,6 +31,7 @@ __all__ = [
     "distance_quality",
     "PrrWindow",
     "select_neighbours",
+    "select_columns",
 ]
 
 #: Default RSSI end points (dBm) of the q^RSSI map: a typical 2.4 GHz receiver's floor and a
@@ -95,10 +97,33 @@ class PrrWindow:
         return sum(r for _, r in self._log) / expected
 
 
-def _sort_key(nb: Neighbour) -> tuple:
-    # Highest quality first; ties broken by id (ints before strs, each in its natural order) so
-    # that input order never matters.
-    return (-nb.weight, 0, nb.id, "") if isinstance(nb.id, int) else (-nb.weight, 1, 0, nb.id)
+def _natural_key(nid) -> tuple:
+    # ints before strs, each in its natural order
+    return (0, nid, "") if isinstance(nid, int) else (1, 0, nid)
+
+
+def natural_rank(ids) -> np.ndarray:
+    """The rank of each id in the natural order (ints before strs, each ascending)."""
+    order = sorted(range(len(ids)), key=lambda k: _natural_key(ids[k]))
+    rank = np.empty(len(ids), dtype=np.int64)
+    rank[order] = np.arange(len(ids))
+    return rank
+
+
+def select_columns(present: np.ndarray, quality: np.ndarray, stamp: np.ndarray,
+                   tie: np.ndarray, now: float | None, max_age_s: float,
+                   min_quality: float) -> tuple[np.ndarray, np.ndarray]:
+    """Selection for B UAVs x C candidate columns: which candidates are usable (``present``,
+    fresh: now - stamp <= max_age_s where both are known (stamp NaN: unknown), quality >=
+    min_quality) and every row's columns best first (highest quality, ties by ``tie``
+    ascending, unusable ones last). Returns (order (B, C), usable (B, C))."""
+    valid = present.copy()
+    if now is not None:
+        valid &= ~(np.isfinite(stamp) & (now - stamp > max_age_s))
+    valid &= quality >= min_quality
+    neg_q = np.where(valid, -quality, np.inf)
+    order = np.lexsort((np.where(valid, tie, np.iinfo(np.int64).max), neg_q), axis=-1)
+    return order, valid
 
 
 def select_neighbours(
@@ -109,15 +134,16 @@ def select_neighbours(
     max_age_s: float = math.inf,
 ) -> list[Neighbour]:
     """The neighbours a UAV keeps: fresh ones (now - stamp <= max_age_s, when both are known),
-    with quality (their ``weight``) >= min_quality, the best ``max_neighbours`` of them, best first.
+    with quality (their ``weight``) >= min_quality, the best ``max_neighbours`` of them, best first
+    (ties by id: ints before strs, each in its natural order).
     """
     items = check_neighbours(neighbours)
     n = v.integer("max_neighbours", max_neighbours, low=1)
     q_min = v.real("min_quality", min_quality, low=0.0, high=1.0)
     age = v.real("max_age_s", max_age_s, low=0.0, low_open=True, allow_inf=True)
-    if now is not None:
-        t = v.real("now", now)
-        items = [nb for nb in items if nb.stamp is None or t - nb.stamp <= age]
-    items = [nb for nb in items if nb.weight >= q_min]
-    items.sort(key=_sort_key)
-    return items[:n]
+    t = None if now is None else v.real("now", now)
+    stamps = np.array([[np.nan if nb.stamp is None else nb.stamp for nb in items]])
+    order, valid = select_columns(np.ones((1, len(items)), dtype=bool),
+                                  np.array([[nb.weight for nb in items]]), stamps,
+                                  natural_rank([nb.id for nb in items])[None], t, age, q_min)
+    return [items[c] for c in order[0, :n] if valid[0, c]]

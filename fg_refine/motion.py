@@ -1,6 +1,15 @@
-"""The constant-velocity motion model of ``NodeConfig.motion_model = "constant_velocity"``.
+"""The motion models of a node (``NodeConfig.motion``): how the previous state is carried to now
+and fused with this epoch's fix (:func:`carry`), and the constant-velocity filter behind
+:class:`~fg_refine.config.ConstantVelocity`.
 
-A node keeps x = (p, v), position (m) and velocity (m/s), with a 6 x 6 covariance P (blocks
+Static (published): the prior is the fix as it is; a missing fix gives the previous state with
+its covariance times gamma_loss. RandomWalk: the previous state predicted by a random walk,
+P = Sigma^ + (v dt)^2 I (or p^ + v_meas dt, Sigma^ + dt^2 Sigma_v with a measured velocity), is
+fused with the fix by a Kalman update, K = P (P + Sigma~)^-1, mean p^ + K (p~ - p^), covariance
+(I - K) P; a missing fix leaves the prediction (at the loss speed).
+
+ConstantVelocity keeps x = (p, v), position (m) and velocity (m/s), with a 6 x 6 covariance P
+(blocks
 P_pp m^2, P_pv m^2/s, P_vv m^2/s^2). Per epoch of dt seconds:
 
     predict    x <- F x,  P <- F P F^T + Q,   F = [[I, dt I], [0, I]],
@@ -22,7 +31,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["initial_motion", "predict", "update", "condition_on_position"]
+from .config import ConstantVelocity, RandomWalk, Static
+
+__all__ = ["initial_motion", "predict", "update", "condition_on_position", "carry",
+           "fuse_with_prediction", "start"]
 
 _P = slice(0, 3)
 _V = slice(3, 6)
@@ -90,3 +102,81 @@ def condition_on_position(x, p6, position, covariance):
     # the position block is the posterior itself (exactly, not up to rounding)
     p_new[..., _P, _P] = _sym(np.asarray(covariance, dtype=float))
     return x_new, p_new
+
+
+def fuse_with_prediction(pred_position, pred_covariance, fix_position, fix_covariance):
+    """Kalman update of a prediction (P) by a fix (R): K = P (P + R)^-1, mean = pred +
+    K (fix - pred), covariance (I - K) P, symmetrised. (3,) / (3, 3) or batches (B, 3) /
+    (B, 3, 3)."""
+    pred_position = np.asarray(pred_position, dtype=float)
+    pred = np.asarray(pred_covariance, dtype=float)
+    s = pred + np.asarray(fix_covariance, dtype=float)
+    # K = P S^-1, and S, P symmetric: K^T = S^-1 P
+    gain = np.swapaxes(np.linalg.solve(s, pred), -1, -2)
+    innov = np.asarray(fix_position, dtype=float) - pred_position
+    mean = pred_position + np.einsum("...ij,...j->...i", gain, innov)
+    cov = pred - gain @ pred
+    return mean, _sym(cov)
+
+
+def _walk(position, covariance, dt, speed_mps, velocity, velocity_cov):
+    """The random walk's prediction: (p^, Sigma^ + (v dt)^2 I), or with a measured velocity
+    (p^ + v dt, Sigma^ + dt^2 Sigma_v)."""
+    if velocity is not None:
+        return position + velocity * dt, covariance + dt * dt * velocity_cov
+    reach = speed_mps * dt
+    return position, covariance + reach * reach * np.eye(3)
+
+
+def carry(model, position, covariance, state6, has_state, fix_available, fix_position,
+          fix_covariance, dt_s, velocity=None, velocity_cov=None):
+    """This epoch's prior for B rows under ``model`` (the module docstring).
+
+    position (B, 3), covariance (B, 3, 3): the previous refined states (rows without one,
+    ``has_state`` False, are ignored); state6: the (x, P) of ConstantVelocity, else None;
+    fix_available (B,), fix_position (B, 3) and fix_covariance (B, 3, 3) (after Algorithm 2's
+    inflation); dt_s the time since the last step (None: the model's default_dt_s); velocity
+    (B, 3) and velocity_cov (B, 3, 3): a measured velocity, or None (Static ignores it).
+    Returns (prior position, prior covariance, the new state6 or None); rows with neither a fix
+    nor a state are NaN.
+    """
+    loss = ~fix_available
+    if isinstance(model, Static):
+        pos = np.where(loss[:, None], position, fix_position)
+        cov = np.where(loss[:, None, None], covariance * model.gamma_loss, fix_covariance)
+        return pos, cov, None
+    dt = model.default_dt_s if dt_s is None else dt_s
+    fused = np.flatnonzero(fix_available & has_state)
+    if isinstance(model, RandomWalk):
+        lost_pos, lost = _walk(position, covariance, dt, model.loss_speed_mps, velocity,
+                               velocity_cov)
+        pos = np.where(loss[:, None], lost_pos, fix_position)
+        cov = np.where(loss[:, None, None], lost, fix_covariance)
+        if fused.size:
+            pred_pos, pred_cov = _walk(position, covariance, dt, model.process_speed_mps,
+                                       velocity, velocity_cov)
+            pos[fused], cov[fused] = fuse_with_prediction(pred_pos[fused], pred_cov[fused],
+                                                          pos[fused], cov[fused])
+        return pos, cov, None
+    if not isinstance(model, ConstantVelocity):
+        raise TypeError(f"unknown motion model {model!r}")
+    x, p6 = predict(*state6, dt, model.accel_sigma_mps2)
+    if velocity is not None:
+        x, p6 = update(x, p6, velocity, velocity_cov, "velocity")
+    x, p6 = x.copy(), p6.copy()
+    if fused.size:
+        x[fused], p6[fused] = update(x[fused], p6[fused], fix_position[fused],
+                                     fix_covariance[fused], "position")
+    fresh = np.flatnonzero(fix_available & ~has_state)
+    if fresh.size:
+        x[fresh], p6[fresh] = initial_motion(fix_position[fresh], fix_covariance[fresh],
+                                             model.speed_sigma_mps)
+    return x[:, :3].copy(), p6[:, :3, :3].copy(), (x, p6)
+
+
+def start(model, position, covariance):
+    """The state6 of rows that start at (position, covariance) (ConstantVelocity: velocity 0
+    with the model's speed sigma), or None for the other models."""
+    if isinstance(model, ConstantVelocity):
+        return initial_motion(position, covariance, model.speed_sigma_mps)
+    return None

@@ -21,10 +21,9 @@ from collections.abc import Iterable
 import numpy as np
 
 from .errors import FgRefineError
-from .refine import check_neighbours
-from .types import Neighbour
+from .types import Neighbour, check_neighbours
 
-__all__ = ["multilaterate", "MIN_SPREAD_RATIO"]
+__all__ = ["multilaterate", "multilaterate_arrays", "MIN_SPREAD_RATIO"]
 
 #: Smallest accepted ratio of the least to the largest singular value of the centred neighbour
 #: positions (1: a perfectly round spread; 0: coplanar).
@@ -41,11 +40,23 @@ def multilaterate(neighbours: Iterable[Neighbour], min_spread_ratio: float = MIN
     if not 0.0 < min_spread_ratio <= 1.0:
         raise FgRefineError(f"min_spread_ratio must be in (0, 1], got {min_spread_ratio!r}")
     items = [nb for nb in check_neighbours(neighbours) if nb.weight > 0.0]
-    if len(items) < 4:
+    if not items:
         return None
-    p = np.array([nb.position for nb in items])
-    d = np.array([nb.range for nb in items])
-    sigma = np.array([nb.range_sigma / np.sqrt(nb.weight) for nb in items])
+    return multilaterate_arrays(np.array([nb.position for nb in items]),
+                                np.array([nb.range for nb in items]),
+                                np.array([nb.range_sigma / np.sqrt(nb.weight) for nb in items]),
+                                min_spread_ratio)
+
+
+def multilaterate_arrays(positions: np.ndarray, ranges: np.ndarray, sigmas: np.ndarray,
+                         min_spread_ratio: float = MIN_SPREAD_RATIO
+                         ) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`multilaterate` on arrays: positions (K, 3) m, ranges (K,) m, sigmas (K,) m."""
+    if not 0.0 < min_spread_ratio <= 1.0:
+        raise FgRefineError(f"min_spread_ratio must be in (0, 1], got {min_spread_ratio!r}")
+    p, d, sigma = positions, ranges, sigmas
+    if len(d) < 4:
+        return None
     centred = p - p.mean(axis=0)
     sv = np.linalg.svd(centred, compute_uv=False)
     if not sv[0] > 0.0 or sv[2] / sv[0] < min_spread_ratio:

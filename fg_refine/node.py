@@ -1,31 +1,29 @@
-"""The stateful per-UAV refiner: Algorithm 2 around trust (Algorithm 3) and refinement
-(Algorithm 1), with neighbour selection. It remembers what must persist between epochs: the last
-refined state and the trust memory.
+"""The stateful refiner: Algorithm 2 around trust (Algorithm 3) and refinement (Algorithm 1), with
+neighbour selection, written once for B UAVs (:class:`SwarmNodes`); :class:`UavNode` is the same
+code for one UAV with neighbours as :class:`~fg_refine.Neighbour` objects. A node remembers
+what must persist between epochs: the last refined state (and velocity), and the trust memory.
 
-One epoch, ``UavNode.step(fix, neighbours, now)``:
+One epoch, per UAV:
 
-1. Prior (Algorithm 2). Loss (no fix): p~ = p^(t-1), Sigma~ = gamma_loss Sigma^(t-1).
-   No fix and no state at all: closed-form multilateration (fg_refine.multilat) from four or
-   more well-spread neighbours, its covariance times MULTILATERATION_INFLATION.
-   Low confidence (``fix.low_confidence`` or tr(Sigma~) > Sigma_max): Sigma~ <- gamma_boot Sigma~.
-   Otherwise the fix as it is. With ``fuse_previous`` the fix is fused with the previous state
-   carried to now (a random walk, or with ``motion_model = "constant_velocity"`` the node's
-   own position-and-velocity filter, fg_refine.motion).
-2. Selection: drop messages older than Delta_max, links below the minimum quality, keep the top n
-   by quality (each neighbour's ``weight`` is its link quality q_ij here).
-3. Trust (Algorithm 3) against p_ref = the fix if there is one, else the prior of step 1
-   (p^(t-1) under the published rules): omega_ij, F_i(t).
-   With ``select_unflagged``, steps 2 and 3 swap: trust checks every fresh message, then the top
-   n go to unflagged neighbours first.
-4. Refinement (Algorithm 1) with the prior of step 1 and the weights of step 3. With
-   ``outage_window`` and no fix, the outage smoother (fg_refine.outage) instead: the last epochs
-   of the outage solved again as one trajectory with this epoch's ranges added.
+1. Prior (Algorithm 2, :func:`fg_refine.motion.carry`). A fix marked low-confidence (by its
+   stack, or trace(Sigma~) > Sigma_max) is inflated by gamma_boot; the motion model then carries
+   the previous state to now and fuses the fix with it (or stands in for a missing one). No fix
+   and no state at all: closed-form multilateration (fg_refine.multilat) from four or more
+   well-spread neighbours, its covariance times MULTILATERATION_INFLATION.
+2. Selection (fg_refine.links): drop messages older than Delta_max and links below the minimum
+   quality, keep the top n by quality q_ij. A reported covariance is grown by the message's age.
+3. Trust (Algorithm 3, fg_refine.trust) against p_ref = the fix as reported if there is one,
+   else the prior of step 1: omega_ij and F_i(t). With ``select_unflagged`` steps 2 and 3 swap:
+   trust checks every fresh message, then the top n go to unflagged neighbours first.
+4. Refinement (Algorithm 1, fg_refine.solver) of the UAVs that kept a neighbour, by the
+   ``batch`` (numpy) or ``gtsam`` engine; the others keep their prior (or, by the published
+   rule, the raw fix or the previous state). With ConstantVelocity the refined position then
+   updates the velocity.
 """
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,24 +32,275 @@ from . import _validation as v
 from . import motion
 from .config import NodeConfig
 from .errors import FgRefineError
-from .links import select_neighbours
-from .multilat import multilaterate
-from .outage import OutageEpoch, smooth
-from .refine import check_neighbours, inflate_neighbours, refine_uav
-from .trust import TrustTracker
-from .types import NeighbourId, Prior, RefinedState, Velocity
+from .links import natural_rank, select_columns
+from .multilat import multilaterate_arrays
+from .solver import ENGINES, BatchProblems, refine_problems
+from .trust import TrustTracker, update
+from .types import NeighbourId, Prior, RefinedState, Velocity, check_neighbours
 
-__all__ = ["UavNode", "NodeStep", "MODES", "fuse_with_prediction"]
+__all__ = ["UavNode", "NodeStep", "SwarmNodes", "SwarmStep", "Candidates", "MODES", "MODE_CODES"]
 
 #: How the prior of an epoch was made: the fix as given, an inflated low-confidence fix, the
-#: previous refined state standing in for a missing fix, or (no fix and no state at all) a
+#: previous state standing in for a missing fix, or (no fix and no state at all) a
 #: closed-form multilateration from four or more well-spread neighbours.
 MODES = ("fix", "low_confidence", "loss", "multilateration")
+#: Integer codes of MODES used in array outputs.
+MODE_CODES = {name: code for code, name in enumerate(MODES)}
 
 #: A multilaterated start rests on the very ranges the graph then uses, so its covariance (the
 #: range information at the solution) is inflated by this before it becomes the prior: it is
 #: mostly a starting point (the published gamma_boot).
 MULTILATERATION_INFLATION = 50.0
+
+
+@dataclass
+class Candidates:
+    """The messages heard by each of B UAVs, padded to C columns.
+
+    ids (B, C) int64 neighbour ids in [0, id_space), -1 for padding; position (B, C, 3) m;
+    range (B, C) m; sigma (B, C) m; quality (B, C) in [0, 1] (q_ij); stamp (B, C) s, NaN where
+    unknown; covariance (B, C, 3, 3) m^2, the reported covariances, NaN where none was reported
+    (None: nobody reported one); tie (B, C): the order among equal qualities (None: by id).
+    """
+
+    ids: np.ndarray
+    position: np.ndarray
+    range: np.ndarray
+    sigma: np.ndarray
+    quality: np.ndarray
+    stamp: np.ndarray
+    covariance: np.ndarray | None = None
+    tie: np.ndarray | None = None
+
+
+@dataclass
+class SwarmStep:
+    """One epoch of B nodes. position (B, 3), covariance (B, 3, 3), mode (B,) codes of
+    MODE_CODES; prior_position (B, 3), prior_covariance (B, 3, 3) the priors of step 1;
+    selected (B, n) ids best link first (-1 pads), weight (B, n) omega, flagged (B, n), used
+    (B, n) which entered the graph; n_used (B,); iterations (B,), converged (B,), cost (B,) (0
+    unless the nodes were made ``with_cost``); checked (B, K) the ids trust checked
+    (``selected``, or every fresh candidate with ``select_unflagged``) and checked_flagged (B, K)
+    which of them are flagged."""
+
+    position: np.ndarray
+    covariance: np.ndarray
+    mode: np.ndarray
+    prior_position: np.ndarray
+    prior_covariance: np.ndarray
+    selected: np.ndarray
+    weight: np.ndarray
+    flagged: np.ndarray
+    used: np.ndarray
+    n_used: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    cost: np.ndarray
+    checked: np.ndarray
+    checked_flagged: np.ndarray
+
+
+@dataclass
+class _Selection:
+    """The candidates of step 2 in trust/selection order: one (B, K) array per attribute."""
+
+    valid: np.ndarray
+    ids: np.ndarray
+    position: np.ndarray
+    range: np.ndarray
+    sigma: np.ndarray
+    quality: np.ndarray
+    covariance: np.ndarray | None
+    reported: np.ndarray | None
+
+    def take(self, cols: np.ndarray) -> _Selection:
+        """Columns ``cols`` (B, n) of every row."""
+        rows = np.arange(cols.shape[0])[:, None]
+        return _Selection(*(None if a is None else a[rows, cols] for a in (
+            self.valid, self.ids, self.position, self.range, self.sigma, self.quality,
+            self.covariance, self.reported)))
+
+
+class SwarmNodes:
+    """B per-UAV nodes with one configuration, stepped together.
+
+    Parameters
+    ----------
+    config : NodeConfig shared by all nodes (None: the default).
+    initial_position (B, 3), initial_covariance (B, 3, 3) : the states before the first epoch;
+        a row of NaN has no state (its first epoch needs a fix, or multilateration).
+    id_space : neighbour ids are integers in [0, id_space); trust keys are row * id_space + id.
+    engine : ``batch`` (numpy, all rows at once) or ``gtsam`` (one GTSAM graph per row).
+    with_cost : also return each solve's graph error (``SwarmStep.cost``).
+    tracker : a TrustTracker whose memory the nodes use (UavNode shares its own).
+    """
+
+    def __init__(self, config: NodeConfig | None, initial_position, initial_covariance,
+                 id_space: int, engine: str = "batch", with_cost: bool = False,
+                 tracker: TrustTracker | None = None) -> None:
+        if config is None:
+            config = NodeConfig()
+        elif not isinstance(config, NodeConfig):
+            raise FgRefineError(f"config must be a NodeConfig or None, got {config!r}")
+        v.choice("engine", engine, ENGINES)
+        self.config, self.engine, self.with_cost = config, engine, with_cost
+        self.position = np.array(initial_position, dtype=float)
+        self.covariance = np.array(initial_covariance, dtype=float)
+        b = self.position.shape[0]
+        if self.position.shape != (b, 3) or self.covariance.shape != (b, 3, 3):
+            raise FgRefineError("initial_position must be (B, 3) and initial_covariance "
+                                f"(B, 3, 3), got {self.position.shape} and "
+                                f"{self.covariance.shape}")
+        self.has_state = np.isfinite(self.position).all(axis=1)
+        self.id_space = int(id_space)
+        self.tracker = tracker if tracker is not None else TrustTracker(config.trust)
+        self._last_now: float | None = None
+        # (p, v) per row and its 6 x 6 covariance, for ConstantVelocity
+        self.motion6 = motion.start(config.motion, self.position, self.covariance)
+
+    def _dt(self, now: float | None) -> float | None:
+        dt = now - self._last_now if (now is not None and self._last_now is not None) else None
+        if now is not None:
+            self._last_now = now
+        return dt
+
+    def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
+                  dt_s: float | None = None, velocity=None, velocity_cov=None):
+        """Algorithm 2 for all rows, without changing the nodes: prior mean (B, 3), covariance
+        (B, 3, 3), mode codes (B,), and the motion state behind them (or None). ``velocity``
+        (B, 3) m/s and ``velocity_cov`` (B, 3, 3): each row's measured velocity, or None. Rows
+        with neither fix nor state are NaN (see :meth:`step`)."""
+        cfg = self.config
+        fix_available = np.asarray(fix_available, dtype=bool)
+        trace = np.trace(fix_covariance, axis1=1, axis2=2)
+        low = fix_available & (np.asarray(fix_low_confidence, dtype=bool)
+                               | (trace > cfg.sigma_max_m2))
+        mode = np.where(~fix_available, MODE_CODES["loss"],
+                        np.where(low, MODE_CODES["low_confidence"], MODE_CODES["fix"]))
+        fix_cov = fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None]
+        pos, cov, state6 = motion.carry(cfg.motion, self.position, self.covariance, self.motion6,
+                                        self.has_state, fix_available, fix_position, fix_cov,
+                                        dt_s, velocity, velocity_cov)
+        return pos, cov, mode, state6
+
+    def _multilaterate(self, rows, cand: Candidates, now, prior_pos, prior_cov, mode, state6):
+        """Rows with neither fix nor state start from multilateration (in place)."""
+        cfg = self.config
+        _, fresh = select_columns(cand.ids >= 0, cand.quality, cand.stamp, cand.ids, now,
+                                  cfg.max_age_s, cfg.min_quality)
+        for r in rows:
+            use = fresh[r] & (cand.quality[r] > 0.0)
+            found = multilaterate_arrays(cand.position[r, use], cand.range[r, use],
+                                         cand.sigma[r, use] / np.sqrt(cand.quality[r, use]))
+            if found is None:
+                raise FgRefineError(
+                    "fix is None, the node has no previous state, and fewer than four "
+                    "well-spread neighbours can place it; pass a fix, or give the node an "
+                    "initial state (UavNode(config, initial=Prior(...)))")
+            cov = MULTILATERATION_INFLATION * found[1]
+            prior_pos[r], prior_cov[r], mode[r] = found[0], cov, MODE_CODES["multilateration"]
+            self.position[r], self.covariance[r] = found[0], cov
+            started = motion.start(cfg.motion, found[0][None], cov[None])
+            if started is not None:
+                state6[0][r], state6[1][r] = started[0][0], started[1][0]
+
+    def _select(self, cand: Candidates, now) -> _Selection:
+        """Step 2: the candidates in link order (all fresh ones with select_unflagged, else the
+        best n), reported covariances grown by their age."""
+        cfg = self.config
+        order, valid = select_columns(cand.ids >= 0, cand.quality, cand.stamp,
+                                      cand.ids if cand.tie is None else cand.tie, now,
+                                      cfg.max_age_s, cfg.min_quality)
+        n = min(cfg.max_neighbours, cand.ids.shape[1])
+        take = order if cfg.select_unflagged else order[:, :n]
+        rows = np.arange(take.shape[0])[:, None]
+        sel_valid = valid[rows, take]
+        sel = _Selection(sel_valid, np.where(sel_valid, cand.ids[rows, take], -1),
+                         cand.position[rows, take], cand.range[rows, take],
+                         cand.sigma[rows, take], cand.quality[rows, take], None, None)
+        if cand.covariance is not None:
+            cov = cand.covariance[rows, take]
+            sel.reported = sel_valid & np.isfinite(cov[..., 0, 0])
+            cov = np.where(sel.reported[..., None, None], cov, 0.0)
+            if cfg.neighbour_speed_mps > 0.0 and now is not None:
+                stamp = cand.stamp[rows, take]
+                age = np.where(np.isfinite(stamp), np.maximum(now - stamp, 0.0), 0.0)
+                grow = np.where(sel.reported, (cfg.neighbour_speed_mps * age) ** 2, 0.0)
+                cov = cov + grow[..., None, None] * np.eye(3)
+            sel.covariance = cov
+        return sel
+
+    def _refine(self, sel: _Selection, weight, has_nb, prior_pos, prior_cov, fix_available,
+                fix_position, fix_covariance):
+        """Step 4: (position, covariance, iterations, converged, cost, used) of every row."""
+        b = prior_pos.shape[0]
+        position, covariance = np.empty((b, 3)), np.empty((b, 3, 3))
+        iterations, converged = np.zeros(b, dtype=np.int64), np.ones(b, dtype=bool)
+        cost, used = np.zeros(b), np.zeros(weight.shape, dtype=bool)
+        solve = np.flatnonzero(has_nb)
+        if solve.size:
+            cov = None if sel.covariance is None else sel.covariance[solve]
+            reported = None if sel.reported is None else sel.reported[solve]
+            res = refine_problems(BatchProblems(
+                prior_pos[solve], prior_cov[solve], sel.position[solve], sel.range[solve],
+                np.where(sel.valid, sel.sigma, 1.0)[solve], weight[solve], cov, reported),
+                self.config.refine, self.engine, with_cost=self.with_cost)
+            position[solve], covariance[solve] = res.position, res.covariance
+            iterations[solve], converged[solve] = res.iterations, res.converged
+            cost[solve], used[solve] = res.cost, res.used
+        lonely = np.flatnonzero(~has_nb)
+        if lonely.size:
+            if self.config.no_neighbour_rule == "fix_or_previous":
+                fa = fix_available[lonely]
+                position[lonely] = np.where(fa[:, None], fix_position[lonely],
+                                            self.position[lonely])
+                covariance[lonely] = np.where(fa[:, None, None], fix_covariance[lonely],
+                                              self.covariance[lonely])
+            else:
+                position[lonely], covariance[lonely] = prior_pos[lonely], prior_cov[lonely]
+        return position, covariance, iterations, converged, cost, used
+
+    def step(self, fix_available: np.ndarray, fix_position: np.ndarray,
+             fix_covariance: np.ndarray, fix_low_confidence: np.ndarray, cand: Candidates,
+             now: float | None = None, velocity: np.ndarray | None = None,
+             velocity_cov: np.ndarray | None = None) -> SwarmStep:
+        """One epoch for every row (the module docstring). Rows without a fix ignore their
+        ``fix_*`` entries."""
+        cfg = self.config
+        fix_available = np.asarray(fix_available, dtype=bool)
+        dt = self._dt(now)
+        prior_pos, prior_cov, mode, state6 = self.bootstrap(
+            fix_available, fix_position, fix_covariance, fix_low_confidence, dt, velocity,
+            velocity_cov)
+        stateless = np.flatnonzero(~fix_available & ~self.has_state)
+        if stateless.size:
+            self._multilaterate(stateless, cand, now, prior_pos, prior_cov, mode, state6)
+        sel = self._select(cand, now)
+        has_nb = sel.valid.any(axis=1)
+        # Trust against the fix as reported (not Algorithm 2's inflation, which is a choice to
+        # distrust it in the refinement), else the prior of this epoch.
+        ref = np.where(fix_available[:, None], fix_position, prior_pos)
+        ref_cov = np.where(fix_available[:, None, None], fix_covariance, prior_cov)
+        rows = np.arange(has_nb.size)[:, None]
+        checked = update(self.tracker.store, rows * self.id_space + sel.ids, sel.valid, ref,
+                         ref_cov, sel.position, sel.range, sel.sigma, sel.quality,
+                         sel.covariance)
+        checked_ids, weight, flagged = sel.ids, checked.weight, checked.flagged
+        if cfg.select_unflagged:
+            # unflagged first, each group in link order (the column order); keep n
+            n = min(cfg.max_neighbours, cand.ids.shape[1])
+            again = np.argsort(flagged | ~sel.valid, axis=1, kind="stable")[:, :n]
+            sel, weight, flagged = sel.take(again), weight[rows, again], flagged[rows, again]
+        position, covariance, iterations, converged, cost, used = self._refine(
+            sel, weight, has_nb, prior_pos, prior_cov, fix_available, fix_position,
+            fix_covariance)
+        self.position, self.covariance = position, covariance
+        self.has_state = np.ones(has_nb.size, dtype=bool)
+        if state6 is not None:
+            self.motion6 = motion.condition_on_position(*state6, position, covariance)
+        return SwarmStep(position.copy(), covariance.copy(), mode, prior_pos, prior_cov,
+                         sel.ids, weight, flagged, used, used.sum(axis=1), iterations,
+                         converged, cost, checked_ids, checked.flagged)
 
 
 @dataclass(frozen=True)
@@ -60,8 +309,8 @@ class NodeStep:
 
     state : the refined state of this epoch.
     weights : omega_ij of each selected neighbour (0 for flagged ones).
-    flagged : F_i(t), the selected neighbours flagged this epoch.
-    prior : the prior that entered Algorithm 1 (after Algorithm 2's inflation).
+    flagged : F_i(t), the checked neighbours flagged this epoch.
+    prior : the prior that entered Algorithm 1 (after Algorithm 2's inflation and fusion).
     mode : one of MODES.
     selected : ids of the neighbours kept by selection, best link first.
     checked : ids of the neighbours trust checked this epoch (``selected``, or with
@@ -69,7 +318,7 @@ class NodeStep:
     """
 
     state: RefinedState
-    weights: Mapping[NeighbourId, float]
+    weights: dict[NeighbourId, float]
     flagged: frozenset[NeighbourId]
     prior: Prior
     mode: str
@@ -77,268 +326,136 @@ class NodeStep:
     checked: tuple[NeighbourId, ...] = ()
 
 
-def fuse_with_prediction(pred_position, pred_covariance, fix_position, fix_covariance):
-    """Kalman update of a prediction (P, from :meth:`UavNode.predict`) by a fix
-    (``NodeConfig.fuse_previous``).
-
-    K = P (P + R)^-1 with R the fix covariance; mean = pred + K (fix - pred); covariance
-    (I - K) P, symmetrised. Works on (3,) / (3, 3) or on batches (B, 3) / (B, 3, 3).
-    """
-    pred_position = np.asarray(pred_position, dtype=float)
-    pred = np.asarray(pred_covariance, dtype=float)
-    s = pred + np.asarray(fix_covariance, dtype=float)
-    # K = P S^-1, and S, P symmetric: K^T = S^-1 P
-    gain = np.swapaxes(np.linalg.solve(s, pred), -1, -2)
-    innov = np.asarray(fix_position, dtype=float) - pred_position
-    mean = pred_position + np.einsum("...ij,...j->...i", gain, innov)
-    cov = pred - gain @ pred
-    return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+def _frozen(a: np.ndarray) -> np.ndarray:
+    out = a.copy()
+    out.flags.writeable = False
+    return out
 
 
-def _as_state(name: str, value: Prior | RefinedState | None) -> RefinedState | None:
-    if value is None or isinstance(value, RefinedState):
-        return value
-    if isinstance(value, Prior):
-        return RefinedState(value.position, value.covariance)
-    raise FgRefineError(f"{name} must be a Prior, a RefinedState or None, got {value!r}")
+def _as_state(value: Prior | RefinedState | None):
+    if value is None:
+        return np.full((1, 3), np.nan), np.full((1, 3, 3), np.nan)
+    if isinstance(value, Prior | RefinedState):
+        return value.position[None], value.covariance[None]
+    raise FgRefineError(f"initial must be a Prior, a RefinedState or None, got {value!r}")
+
+
+def _fix_arrays(fix: Prior | None):
+    if fix is None:
+        return np.zeros(1, dtype=bool), np.zeros((1, 3)), np.eye(3)[None], np.zeros(1, bool)
+    if not isinstance(fix, Prior):
+        raise FgRefineError(f"fix must be a Prior or None, got {fix!r}")
+    return (np.ones(1, dtype=bool), fix.position[None], fix.covariance[None],
+            np.array([fix.low_confidence]))
+
+
+def _velocity_arrays(velocity: Velocity | None):
+    if velocity is None:
+        return None, None
+    if not isinstance(velocity, Velocity):
+        raise FgRefineError(f"velocity must be a Velocity or None, got {velocity!r}")
+    return velocity.velocity[None], velocity.covariance[None]
 
 
 class UavNode:
-    """One UAV's refiner across epochs.
+    """One UAV's refiner across epochs: :class:`SwarmNodes` for one row, on the GTSAM engine
+    unless told otherwise.
 
     Parameters
     ----------
     config : :class:`NodeConfig`; None takes the default, ``NodeConfig.paper()`` the published one.
     initial : the state before the first epoch (stands in for a missing first fix).
+    engine : ``gtsam`` (the per-UAV factor graph) or ``batch`` (the numpy engine).
     """
 
-    def __init__(
-        self, config: NodeConfig | None = None, initial: Prior | RefinedState | None = None
-    ) -> None:
-        if config is None:
-            config = NodeConfig()
-        elif not isinstance(config, NodeConfig):
+    def __init__(self, config: NodeConfig | None = None,
+                 initial: Prior | RefinedState | None = None, engine: str = "gtsam") -> None:
+        config = NodeConfig() if config is None else config
+        if not isinstance(config, NodeConfig):
             raise FgRefineError(f"config must be a NodeConfig or None, got {config!r}")
-        self.config = config
         self.trust = TrustTracker(config.trust)
-        self._state = _as_state("initial", initial)
-        self._last_now: float | None = None
-        # (p, v) and its 6 x 6 covariance for motion_model = "constant_velocity"
-        self._motion: tuple[np.ndarray, np.ndarray] | None = None
-        # outage_window: (state before the epoch, OutageEpoch) of the current outage's epochs
-        self._outage: deque = deque(maxlen=max(config.outage_window, 1))
+        self._core = SwarmNodes(config, *_as_state(initial), id_space=2**40, engine=engine,
+                                with_cost=True, tracker=self.trust)
 
     @property
-    def velocity(self) -> Velocity | None:
-        """The estimated velocity (m/s) and its covariance (``constant_velocity`` only; None
-        before the first step or with the random walk)."""
-        if self._motion is None:
-            return None
-        x, p6 = self._motion
-        return Velocity(x[3:], p6[3:, 3:])
-
-    def _carried_motion(self, dt_s: float | None, velocity: Velocity | None):
-        """``constant_velocity``: (p, v) predicted to now, updated by a measured velocity."""
-        cfg = self.config
-        state6 = self._motion
-        if state6 is None:  # the first step from the initial state
-            state6 = motion.initial_motion(self._state.position, self._state.covariance,
-                                           cfg.speed_sigma_mps)
-        dt = cfg.default_dt_s if dt_s is None else dt_s
-        x, p6 = motion.predict(*state6, dt, cfg.accel_sigma_mps2)
-        if velocity is not None:
-            x, p6 = motion.update(x, p6, velocity.velocity, velocity.covariance, "velocity")
-        return x, p6
+    def config(self) -> NodeConfig:
+        return self._core.config
 
     @property
     def state(self) -> RefinedState | None:
         """The last refined state (or the initial one before the first step)."""
-        return self._state
+        if not self._core.has_state[0]:
+            return None
+        return RefinedState(_frozen(self._core.position[0]), _frozen(self._core.covariance[0]))
 
-    def predict(self, dt_s: float | None, speed_mps: float,
-                velocity: Velocity | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The previous state carried to now: without a velocity, a random walk,
-        (p^, Sigma^ + (speed_mps dt)^2 I); with one, (p^ + v dt, Sigma^ + dt^2 Sigma_v)."""
-        cfg = self.config
-        dt = cfg.default_dt_s if dt_s is None else dt_s
-        prev = self._state
-        if velocity is not None:
-            return prev.position + velocity.velocity * dt, \
-                prev.covariance + dt * dt * velocity.covariance
-        reach = speed_mps * dt
-        return prev.position, prev.covariance + reach * reach * np.eye(3)
+    @property
+    def velocity(self) -> Velocity | None:
+        """The estimated velocity (m/s) and its covariance (ConstantVelocity only; None with
+        another model)."""
+        if self._core.motion6 is None or not self._core.has_state[0]:
+            return None
+        x, p6 = self._core.motion6
+        return Velocity(x[0, 3:], p6[0, 3:, 3:])
 
     def bootstrap_prior(self, fix: Prior | None, dt_s: float | None = None,
                         velocity: Velocity | None = None) -> tuple[Prior, str]:
-        """Algorithm 2, lines 1-5: the prior for this epoch and the mode that produced it.
+        """Algorithm 2: the prior for this epoch and the mode that produced it, without changing
+        the node. ``dt_s``: seconds since the previous state (None: the motion model's
+        default); ``velocity``: the UAV's own measured velocity (see fg_refine.motion)."""
+        arrays = _fix_arrays(fix)
+        if fix is None and self.state is None:
+            raise FgRefineError(
+                "fix is None and the node has no previous state; pass a fix, or give the "
+                "node an initial state (UavNode(config, initial=Prior(...)))")
+        pos, cov, mode, _ = self._core.bootstrap(*arrays, dt_s, *_velocity_arrays(velocity))
+        name = MODES[int(mode[0])]
+        return Prior(pos[0], cov[0], name == "low_confidence"), name
 
-        ``dt_s``: seconds since the previous state (for ``loss_prior = "motion"`` and
-        ``fuse_previous``; None takes ``default_dt_s``). ``velocity``: the UAV's own measured
-        velocity, which replaces the random walk of those two predictions (see :meth:`predict`),
-        or with ``constant_velocity`` updates the estimated one; the published rules (``scale``
-        loss, no fusion) do not use it. The node's state is not changed.
-        """
-        prior, mode, _ = self._prior(fix, dt_s, velocity)
-        return prior, mode
-
-    def _prior(self, fix, dt_s, velocity):
-        """(prior, mode, the (p, v) state behind the prior or None): see bootstrap_prior."""
-        cfg = self.config
-        if velocity is not None and not isinstance(velocity, Velocity):
-            raise FgRefineError(f"velocity must be a Velocity or None, got {velocity!r}")
-        constant_velocity = cfg.motion_model == "constant_velocity"
-        if fix is None:
-            if self._state is None:
-                raise FgRefineError(
-                    "fix is None and the node has no previous state; pass a fix, or give the "
-                    "node an initial state (UavNode(config, initial=Prior(...)))"
-                )
-            prev = self._state
-            if constant_velocity:
-                x, p6 = self._carried_motion(dt_s, velocity)
-                return Prior(x[:3], p6[:3, :3]), "loss", (x, p6)
-            if cfg.loss_prior == "motion":
-                return Prior(*self.predict(dt_s, cfg.loss_speed_mps, velocity)), "loss", None
-            return Prior(prev.position, cfg.gamma_loss * prev.covariance), "loss", None
-        if not isinstance(fix, Prior):
-            raise FgRefineError(f"fix must be a Prior or None, got {fix!r}")
-        if fix.low_confidence or float(np.trace(fix.covariance)) > cfg.sigma_max_m2:
-            prior, mode = Prior(fix.position, cfg.gamma_boot * fix.covariance, True), \
-                "low_confidence"
-        else:
-            prior, mode = fix, "fix"
-        if constant_velocity:
-            if self._state is None:
-                state6 = motion.initial_motion(prior.position, prior.covariance,
-                                               cfg.speed_sigma_mps)
-            else:
-                state6 = motion.update(*self._carried_motion(dt_s, velocity), prior.position,
-                                       prior.covariance, "position")
-            x, p6 = state6
-            return Prior(x[:3], p6[:3, :3], prior.low_confidence), mode, state6
-        if cfg.fuse_previous and self._state is not None:
-            pred_pos, pred_cov = self.predict(dt_s, cfg.process_speed_mps, velocity)
-            pos, cov = fuse_with_prediction(pred_pos, pred_cov, prior.position,
-                                            prior.covariance)
-            prior = Prior(pos, cov, prior.low_confidence)
-        return prior, mode, None
+    def _candidates(self, items) -> Candidates:
+        """The neighbours as one row of candidates, in their natural id order."""
+        items = [items[c] for c in np.argsort(natural_rank([nb.id for nb in items]))]
+        k = len(items)
+        reported = any(nb.covariance is not None for nb in items)
+        cov = np.full((1, k, 3, 3), np.nan) if reported else None
+        for c, nb in enumerate(items):
+            if nb.covariance is not None:
+                cov[0, c] = nb.covariance
+        return Candidates(
+            np.array([[self.trust.key(nb.id) for nb in items]], dtype=np.int64).reshape(1, k),
+            np.array([nb.position for nb in items]).reshape(1, k, 3),
+            np.array([[nb.range for nb in items]]).reshape(1, k),
+            np.array([[nb.range_sigma for nb in items]]).reshape(1, k),
+            np.array([[nb.weight for nb in items]]).reshape(1, k),
+            np.array([[np.nan if nb.stamp is None else nb.stamp for nb in items]]).reshape(1, k),
+            cov, np.arange(k, dtype=np.int64)[None]), items
 
     def step(self, fix: Prior | None, neighbours: Iterable, now: float | None = None,
              velocity: Velocity | None = None) -> NodeStep:
         """Refine this epoch (see the module docstring) and remember the result.
 
-        Parameters
-        ----------
-        fix : this epoch's local fix, or None when it is missing.
-        neighbours : the messages heard, each a Neighbour whose ``weight`` is its link quality.
-        now : the current time in seconds, against which message stamps are aged; None skips
-            the age check.
-        velocity : the UAV's own measured velocity since the previous step, or None (see
-            :meth:`bootstrap_prior`).
+        fix : this epoch's local fix, or None when it is missing. neighbours : the messages
+        heard, each a Neighbour whose ``weight`` is its link quality. now : the current time in
+        seconds, against which message stamps are aged (None skips the age check). velocity :
+        the UAV's own measured velocity since the previous step, or None.
         """
-        cfg = self.config
-        items = check_neighbours(neighbours)
-        if now is not None:
-            now = v.real("now", now)
-        dt = now - self._last_now if (now is not None and self._last_now is not None) else None
-        if now is not None:
-            self._last_now = now
-        if fix is None and self._state is None:
-            # No fix and no history: bootstrap from the neighbours' ranges alone, if they
-            # surround the UAV well enough; the estimate rests on the same ranges the graph
-            # uses next, so it enters as a prior inflated by MULTILATERATION_INFLATION (mostly a
-            # start point).
-            fresh = select_neighbours(items, max(len(items), 1), cfg.min_quality, now=now,
-                                      max_age_s=cfg.max_age_s)
-            found = multilaterate(fresh)
-            if found is None:
-                raise FgRefineError(
-                    "fix is None, the node has no previous state, and fewer than four "
-                    "well-spread neighbours can place it; pass a fix, or give the node an "
-                    "initial state (UavNode(config, initial=Prior(...)))")
-            cov = MULTILATERATION_INFLATION * found[1]
-            self._state = RefinedState(found[0], cov)
-            prior, mode = Prior(found[0], cov, True), "multilateration"
-            state6 = (motion.initial_motion(prior.position, prior.covariance,
-                                            cfg.speed_sigma_mps)
-                      if cfg.motion_model == "constant_velocity" else None)
-        else:
-            prior, mode, state6 = self._prior(fix, dt, velocity)
-        smoothing = cfg.outage_window > 0 and mode == "loss"
-        if not smoothing:
-            self._outage.clear()
-        budget = max(len(items), 1) if cfg.select_unflagged else cfg.max_neighbours
-        selected = select_neighbours(
-            items, budget, cfg.min_quality, now=now, max_age_s=cfg.max_age_s
-        )
-        kappa = cfg.neighbour_covariance_scale
-        if kappa != 1.0:
-            # a report's error is correlated with the ones heard before (see NodeConfig)
-            selected = [nb.with_covariance(kappa * nb.covariance)
-                        if nb.covariance is not None else nb for nb in selected]
-        if cfg.neighbour_speed_mps > 0.0 and now is not None:
-            # a report is as old as its stamp: grow its covariance by the motion since
-            speed = cfg.neighbour_speed_mps
-            selected = [nb.with_covariance(nb.covariance + (speed * max(now - nb.stamp, 0.0))
-                                           ** 2 * np.eye(3))
-                        if nb.covariance is not None and nb.stamp is not None else nb
-                        for nb in selected]
-        if not selected and smoothing:
-            state = self._smooth(prior, (), dt, velocity)
-            self._remember(state, state6)
-            return NodeStep(state, {}, frozenset(), prior, mode, (), ())
-        if not selected:
-            if cfg.no_neighbour_rule == "fix_or_previous":
-                kept = fix if fix is not None else self._state
-                state = RefinedState(kept.position, kept.covariance)
-            else:
-                state = RefinedState(prior.position, prior.covariance)
-            self._remember(state, state6)
-            return NodeStep(state, {}, frozenset(), prior, mode, (), ())
-        # The reference and its uncertainty: the fix as reported (not Algorithm 2's inflation,
-        # which is a choice to distrust it in the refinement), else the prior of this epoch.
-        # With trust_reference = "prior", the prior of this epoch (fused, with fuse_previous).
-        if cfg.trust_reference == "prior" or fix is None:
-            reference, reference_cov = prior.position, prior.covariance
-        else:
-            reference, reference_cov = fix.position, fix.covariance
-        update = self.trust.update(reference, selected, reference_cov)
-        checked = tuple(nb.id for nb in selected)
-        if cfg.select_unflagged:
-            # stable sort: unflagged first, each group still best link first
-            selected = sorted(selected, key=lambda nb: nb.id in update.flagged)
-            selected = selected[:cfg.max_neighbours]
-        weights = {nb.id: update.weights[nb.id] for nb in selected}
-        weighted = [nb.with_weight(weights[nb.id]) for nb in selected]
-        if smoothing:
-            state = self._smooth(prior, weighted, dt, velocity)
-        else:
-            state = refine_uav(prior, weighted, cfg.refine)
-        self._remember(state, state6)
-        return NodeStep(state, weights, update.flagged, prior, mode,
-                        tuple(nb.id for nb in selected), checked)
-
-    def _smooth(self, prior: Prior, weighted, dt_s, velocity) -> RefinedState:
-        """``outage_window``: this epoch joins the outage window and the window is solved
-        (fg_refine.outage). The ranges enter as refine_uav would use them this epoch (inflated
-        on the line of sight from this epoch's prior)."""
-        cfg = self.config
-        dt = cfg.default_dt_s if dt_s is None else dt_s
-        if velocity is not None:
-            inc, inc_cov = velocity.velocity * dt, dt * dt * velocity.covariance
-        else:
-            inc, inc_cov = np.zeros(3), (cfg.outage_speed_mps * dt) ** 2 * np.eye(3)
-        active = [nb for nb in weighted if nb.weight > 0.0]
-        if cfg.refine.neighbour_uncertainty == "inflate":
-            active = inflate_neighbours(prior.position, active, cfg.refine.unreported_variance_m2)
-        self._outage.append((self._state, OutageEpoch(inc, inc_cov, tuple(active))))
-        window = list(self._outage)
-        start = [before.position for before, _ in window] + [prior.position]
-        return smooth(window[0][0], [ep for _, ep in window], start, cfg.refine)
-
-    def _remember(self, state: RefinedState, state6) -> None:
-        """Keep the refined state; with ``constant_velocity`` carry its news to the velocity."""
-        self._state = state
-        if state6 is not None:
-            self._motion = motion.condition_on_position(*state6, state.position,
-                                                        state.covariance)
+        arrays = _fix_arrays(fix)
+        cand, items = self._candidates(check_neighbours(neighbours))
+        now = None if now is None else v.real("now", now)
+        out = self._core.step(*arrays, cand, now, *_velocity_arrays(velocity))
+        by_key = {self.trust.key(nb.id): nb.id for nb in items}
+        selected = tuple(by_key[int(k)] for k in out.selected[0] if k >= 0)
+        weights = {by_key[int(k)]: float(w) for k, w in zip(out.selected[0], out.weight[0],
+                                                           strict=True) if k >= 0}
+        used = tuple(by_key[int(k)] for k, u in zip(out.selected[0], out.used[0], strict=True)
+                     if u)
+        state = RefinedState(_frozen(out.position[0]), _frozen(out.covariance[0]),
+                             int(out.iterations[0]),
+                             bool(out.converged[0]), used, float(out.cost[0]))
+        mode = MODES[int(out.mode[0])]
+        prior = Prior(out.prior_position[0], out.prior_covariance[0],
+                      mode in ("low_confidence", "multilateration"))
+        flagged = frozenset(by_key[int(k)] for k, f in zip(out.checked[0],
+                                                          out.checked_flagged[0], strict=True)
+                            if f)
+        checked = tuple(by_key[int(k)] for k in out.checked[0] if k >= 0)
+        return NodeStep(state, weights, flagged, prior, mode, selected, checked)

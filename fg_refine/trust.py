@@ -1,23 +1,33 @@
 """Algorithm 3: range-consistency trust of each neighbour, smoothed over time.
 
 For neighbour j of UAV i at epoch t, with reference position p_ref (the fix if available, else
-the previous refined position):
+this epoch's prior) and range d^_ij to the reported position p^_j:
 
-    eps_ij  = | ||p_ref - p^_j|| - d^_ij | / sigma_d,ij          normalised range mismatch
-    s_ij    = exp(-eps_ij^2 / (2 lambda^2))                       instantaneous trust
-    sbar_ij = eta sbar_ij(t-1) + (1 - eta) s_ij                    EMA, sbar(-1) = initial
-    j in F_i(t)  iff  sbar_ij < s_min                              flagged (published rule)
-    nbar_ij = eta_n nbar_ij(t-1) + (1 - eta_n) eps_ij^2            smoothed NIS, nbar(-1) = 1
-    j in F_i(t)  iff  nbar_ij > nis_limit                          flagged (``nis`` rule)
-    mbar_ij = eta_n mbar_ij(t-1) + (1 - eta_n) e_ij                smoothed signed residual,
-    j in F_i(t)  iff  |mbar_ij| > mean_limit  (also, ``nis`` rule)   e and b in FLAG_RULES
-    omega_ij = q_ij sbar_ij,  and 0 for j in F_i(t)                influence weight (published;
-    omega_ij = 1,             and 0 for j in F_i(t)                 ``weight_rule = "gate"``)
+    eps_ij  = | ||p_ref - p^_j|| - d^_ij | / scale_ij              normalised range mismatch
+    scale   = sigma_d (``range``) or sqrt(sigma_d^2 + u^T (Sigma_j + Sigma_ref) u) (``full``)
+    s_ij    = exp(-eps_ij^2 / (2 lambda^2))                        instantaneous trust
+    sbar_ij = eta sbar_ij(t-1) + (1 - eta) s_ij                     EMA, sbar(-1) = initial
+    j in F_i(t)  iff  sbar_ij < s_min                               flagged (``score``, published)
+    nbar_ij = eta_n nbar_ij(t-1) + (1 - eta_n) eps_ij^2             smoothed NIS, nbar(-1) = 1
+    mbar_ij = eta_n mbar_ij(t-1) + (1 - eta_n) e_ij                 smoothed signed residual
+    j in F_i(t)  iff  nbar_ij > nis_limit, or |mbar_ij| > mean_limit and
+                      |mbar_ij| scale_ij >= mean_floor_m            flagged (``nis``)
+    omega_ij = q_ij sbar_ij (``quality_score``, published) or 1 (``gate``); 0 for j in F_i(t)
+
+with e = (d^ - ||p_ref - p^_j|| + b) / scale and b = (tr Sigma - u^T Sigma u) / (2 ||p_ref -
+p^_j||), Sigma = Sigma_ref + Sigma_j, the mean by which noise in the two positions lengthens
+their distance (distance floored at sqrt(tr Sigma); b = 0 on the ``range`` scale). A bias of
+beta sigmas on a link moves eps^2 by only beta^2 on average, but mbar by beta. The bounded score
+saturates for any large lie, so a neighbour whose lie is large in some epochs and small in
+others averages to a middling sbar; eps^2 keeps the size of each lie, and for an honest
+neighbour it is chi-square with 1 dof when the scale is right, which sets the false-flag rate.
+
+:func:`update` is the one implementation, over B UAVs x K neighbours; :class:`TrustTracker` is
+its front for one UAV with neighbour ids of any kind.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
@@ -26,25 +36,146 @@ import numpy as np
 from . import _validation as v
 from .config import TrustConfig
 from .errors import FgRefineError
-from .refine import check_neighbours, line_of_sight_variance
-from .types import Neighbour, NeighbourId
+from .geometry import line_of_sight_variance
+from .types import Neighbour, NeighbourId, check_neighbours
 
-__all__ = ["TrustTracker", "TrustUpdate", "signed_residual", "mean_flags"]
+__all__ = ["TrustTracker", "TrustUpdate", "TrustMemory", "TrustArrays", "update"]
+
+
+class PairStore:
+    """Sparse map int64 key -> float with sorted keys, vectorised get, set and delete."""
+
+    def __init__(self, default: float) -> None:
+        self.default = default
+        self.keys = np.empty(0, dtype=np.int64)
+        self.vals = np.empty(0, dtype=float)
+
+    def _find(self, keys: np.ndarray):
+        pos = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)
+        return pos, self.keys[pos] == keys
+
+    def get(self, keys: np.ndarray) -> np.ndarray:
+        if self.keys.size == 0:
+            return np.full(keys.shape, self.default)
+        pos, found = self._find(keys)
+        return np.where(found, self.vals[pos], self.default)
+
+    def set(self, keys: np.ndarray, vals: np.ndarray) -> None:
+        if self.keys.size:
+            pos, found = self._find(keys)
+            self.vals[pos[found]] = vals[found]
+            keys, vals = keys[~found], vals[~found]
+        if keys.size:
+            all_keys = np.concatenate([self.keys, keys])
+            all_vals = np.concatenate([self.vals, vals])
+            order = np.argsort(all_keys, kind="stable")
+            self.keys, self.vals = all_keys[order], all_vals[order]
+
+    def delete(self, keys: np.ndarray | None = None) -> None:
+        """Drop the given keys (all of them when None)."""
+        if keys is None:
+            self.keys, self.vals = self.keys[:0], self.vals[:0]
+            return
+        keep = ~np.isin(self.keys, keys)
+        self.keys, self.vals = self.keys[keep], self.vals[keep]
+
+
+class TrustMemory:
+    """What Algorithm 3 remembers between epochs, per integer pair key: sbar, nbar and mbar."""
+
+    def __init__(self, config: TrustConfig) -> None:
+        self.config = config
+        self.sbar = PairStore(config.initial)
+        self.nbar = PairStore(1.0)
+        self.mbar = PairStore(0.0)
+
+    def forget(self, keys: np.ndarray | None = None) -> None:
+        for store in (self.sbar, self.nbar, self.mbar):
+            store.delete(keys)
+
+
+@dataclass
+class TrustArrays:
+    """One update of B x K pairs: eps, s, sbar (1 where trust is off), nbar and mbar (NaN where
+    their rule is off), flagged and omega (0 for padding)."""
+
+    residual: np.ndarray
+    score: np.ndarray
+    smoothed: np.ndarray
+    nis: np.ndarray
+    mean: np.ndarray
+    flagged: np.ndarray
+    weight: np.ndarray
 
 
 def signed_residual(range_m, dist_m, trace_m2, los_m2, scale_m):
-    """e of the mean test (config.FLAG_RULES): (d^ - ||p_ref - p^_j|| + b) / scale with
-    b = (tr Sigma - u^T Sigma u) / (2 max(||p_ref - p^_j||, sqrt(tr Sigma))), Sigma the two
-    positions' covariances summed (trace ``trace_m2``, on the line of sight ``los_m2``; both 0
-    on the range scale). Scalars or arrays (the batched path calls it too)."""
+    """e of the mean test (module docstring): (d^ - ||p_ref - p^_j|| + b) / scale."""
     floor = np.maximum(np.maximum(dist_m, np.sqrt(trace_m2)), 1e-12)
     return (range_m - dist_m + (trace_m2 - los_m2) / (2.0 * floor)) / scale_m
 
 
-def mean_flags(mbar, scale_m, config: TrustConfig):
-    """Whether the mean test flags: |mbar| > mean_limit and the bias |mbar| x scale is at least
-    mean_floor_m metres. Scalars or arrays."""
-    return (np.abs(mbar) > config.mean_limit) & (np.abs(mbar) * scale_m >= config.mean_floor_m)
+def _scales(ref, ref_cov, pos, sigma, nb_cov, valid, full: bool):
+    """(scale (B, K), the positions' variance on the line of sight, their covariance trace)."""
+    scale = np.where(valid, sigma, 1.0)
+    var = scale**2
+    trace = 0.0
+    if full:
+        if ref_cov is not None:
+            var = var + line_of_sight_variance(ref, pos, np.broadcast_to(
+                ref_cov[:, None], pos.shape + (3,)))
+            trace = np.trace(ref_cov, axis1=1, axis2=2)[:, None]
+        if nb_cov is not None:
+            var += line_of_sight_variance(ref, pos, nb_cov)
+            trace = trace + np.trace(nb_cov, axis1=2, axis2=3)
+        scale = np.sqrt(np.maximum(var, 0.0))
+    return scale, var - np.where(valid, sigma, 1.0) ** 2, trace
+
+
+def _smooth(store: PairStore, keys, valid, eta: float, value, shape) -> np.ndarray:
+    """x(t) = eta x(t-1) + (1 - eta) value on the valid pairs, stored; NaN elsewhere."""
+    out = np.full(shape, np.nan)
+    out[valid] = eta * store.get(keys) + (1.0 - eta) * value[valid]
+    store.set(keys, out[valid])
+    return out
+
+
+def update(memory: TrustMemory, keys: np.ndarray, valid: np.ndarray, ref: np.ndarray,
+           ref_cov: np.ndarray | None, pos: np.ndarray, range_m: np.ndarray, sigma: np.ndarray,
+           quality: np.ndarray, nb_cov: np.ndarray | None) -> TrustArrays:
+    """Check B x K pairs (module docstring) and update ``memory``.
+
+    keys (B, K) int64 pair keys; valid (B, K) which pairs exist; ref (B, 3) m and ref_cov
+    (B, 3, 3) m^2 (or None) the reference; pos (B, K, 3) reported positions, range_m, sigma,
+    quality (B, K); nb_cov (B, K, 3, 3) reported covariances, 0 where none (or None).
+    """
+    tc = memory.config
+    shape = valid.shape
+    diff = ref[:, None, :] - pos
+    dist = np.sqrt(np.einsum("bkd,bkd->bk", diff, diff))
+    scale, los, trace = _scales(ref, ref_cov, pos, sigma, nb_cov, valid,
+                                tc.residual_scale == "full")
+    eps = np.abs(dist - range_m) / scale
+    nis = np.full(shape, np.nan)
+    mean = np.full(shape, np.nan)
+    if not tc.enabled:
+        weight = np.ones(shape) if tc.weight_rule == "gate" else quality.copy()
+        return TrustArrays(eps, np.exp(-0.5 * eps * eps), np.ones(shape), nis, mean,
+                           np.zeros(shape, dtype=bool), np.where(valid, weight, 0.0))
+    k = keys[valid]
+    score = np.exp(-eps * eps / (2.0 * tc.lam * tc.lam))
+    sbar = _smooth(memory.sbar, k, valid, tc.eta, score, shape)
+    if tc.flag_rule == "nis":
+        nis = _smooth(memory.nbar, k, valid, tc.nis_eta, eps * eps, shape)
+        flagged = valid & (nis > tc.nis_limit)
+        if np.isfinite(tc.mean_limit):
+            e = signed_residual(range_m, dist, trace, los, scale)
+            mean = _smooth(memory.mbar, k, valid, tc.nis_eta, e, shape)
+            flagged |= valid & (np.abs(mean) > tc.mean_limit) & (
+                np.abs(mean) * scale >= tc.mean_floor_m)
+    else:
+        flagged = valid & (sbar < tc.s_min)
+    weight = np.where(flagged, 0.0, 1.0 if tc.weight_rule == "gate" else quality * sbar)
+    return TrustArrays(eps, score, sbar, nis, mean, flagged, np.where(valid, weight, 0.0))
 
 
 @dataclass(frozen=True)
@@ -66,10 +197,11 @@ class TrustUpdate:
 
 
 class TrustTracker:
-    """The trust memory sbar_ij of one UAV i over its neighbours j (Algorithm 3).
+    """The trust memory of one UAV i over its neighbours j (Algorithm 3, :func:`update`).
 
     Each neighbour's ``weight`` is read as its link quality q_ij. A neighbour absent from an
-    update keeps its smoothed trust until it is heard again.
+    update keeps its memory until it is heard again. ``keys`` maps neighbour ids (int or str)
+    to the integer keys of the memory; a node that shares this tracker uses the same map.
     """
 
     def __init__(self, config: TrustConfig | None = None) -> None:
@@ -78,106 +210,66 @@ class TrustTracker:
         elif not isinstance(config, TrustConfig):
             raise FgRefineError(f"config must be a TrustConfig or None, got {config!r}")
         self.config = config
-        self._sbar: dict[NeighbourId, float] = {}
-        self._nbar: dict[NeighbourId, float] = {}
-        self._mbar: dict[NeighbourId, float] = {}
+        self.store = TrustMemory(config)
+        self.keys: dict[NeighbourId, int] = {}
+
+    def key(self, neighbour_id: NeighbourId) -> int:
+        """The memory key of a neighbour id (a new one for an id never seen)."""
+        return self.keys.setdefault(neighbour_id, len(self.keys))
 
     def smoothed(self, neighbour_id: NeighbourId) -> float:
         """Current sbar of a neighbour (``initial`` if never checked; 1 with trust disabled)."""
         if not self.config.enabled:
             return 1.0
-        return self._sbar.get(neighbour_id, self.config.initial)
+        key = np.array([self.keys.get(neighbour_id, -1)], dtype=np.int64)
+        return float(self.store.sbar.get(key)[0])
 
     @property
     def memory(self) -> dict[NeighbourId, float]:
         """A copy of the smoothed trust of every neighbour checked so far."""
-        return dict(self._sbar)
+        by_key = dict(zip(self.store.sbar.keys.tolist(), self.store.sbar.vals.tolist(),
+                          strict=True))
+        return {nid: by_key[k] for nid, k in self.keys.items() if k in by_key}
 
     def forget(self, neighbour_id: NeighbourId | None = None) -> None:
         """Drop one neighbour's trust memory, or everyone's when called without an id."""
         if neighbour_id is None:
-            self._sbar.clear()
-            self._nbar.clear()
-            self._mbar.clear()
-        else:
-            self._sbar.pop(neighbour_id, None)
-            self._nbar.pop(neighbour_id, None)
-            self._mbar.pop(neighbour_id, None)
+            self.store.forget()
+        elif neighbour_id in self.keys:
+            self.store.forget(np.array([self.keys[neighbour_id]], dtype=np.int64))
 
     def update(self, reference: Iterable[float], neighbours: Iterable[Neighbour],
                reference_covariance=None) -> TrustUpdate:
-        """Check every neighbour against ``reference`` (metres), update sbar, return omega and F.
-
-        ``reference_covariance`` (m^2): the uncertainty of the reference, used by
-        ``residual_scale = "full"`` (ignored by ``range``).
-        """
+        """Check every neighbour against ``reference`` (metres), update the memory, return
+        omega and F. ``reference_covariance`` (m^2): the uncertainty of the reference, used by
+        ``residual_scale = "full"``."""
         ref = v.position3("reference", reference)
-        full = self.config.residual_scale == "full"
-        if full and reference_covariance is not None:
-            ref_cov = v.covariance3("reference_covariance", reference_covariance)
-        else:
-            ref_cov = None
+        ref_cov = None
+        if reference_covariance is not None:
+            ref_cov = v.covariance3("reference_covariance", reference_covariance)[None]
         items = check_neighbours(neighbours)
+        k = len(items)
+        cov = np.zeros((1, k, 3, 3))
+        for c, nb in enumerate(items):
+            if nb.covariance is not None:
+                cov[0, c] = nb.covariance
+        out = update(self.store, np.array([[self.key(nb.id) for nb in items]], dtype=np.int64),
+                     np.ones((1, k), dtype=bool), ref[None],
+                     ref_cov, np.array([nb.position for nb in items]).reshape(1, k, 3),
+                     np.array([[nb.range for nb in items]]),
+                     np.array([[nb.range_sigma for nb in items]]),
+                     np.array([[nb.weight for nb in items]]), cov)
+        return self.as_update([nb.id for nb in items], out, 0)
+
+    def as_update(self, ids, out: TrustArrays, row: int) -> TrustUpdate:
+        """Row ``row`` of an update of ``ids`` (its columns) as a TrustUpdate."""
+        def keyed(arr) -> dict:
+            return {nid: float(arr[row, c]) for c, nid in enumerate(ids)}
+
         cfg = self.config
-        two_lam_sq = 2.0 * cfg.lam * cfg.lam
-        residuals: dict[NeighbourId, float] = {}
-        scores: dict[NeighbourId, float] = {}
-        smoothed: dict[NeighbourId, float] = {}
-        weights: dict[NeighbourId, float] = {}
-        flagged: set[NeighbourId] = set()
-        nis: dict[NeighbourId, float] = {}
-        mean: dict[NeighbourId, float] = {}
         by_nis = cfg.enabled and cfg.flag_rule == "nis"
-        by_mean = by_nis and math.isfinite(cfg.mean_limit)
-        for nb in items:
-            diff = ref - nb.position
-            dist = math.sqrt(float(diff @ diff))
-            scale = nb.range_sigma
-            var = nb.range_sigma**2
-            if full:
-                if nb.covariance is not None:
-                    var += line_of_sight_variance(ref, nb.position, nb.covariance)
-                if ref_cov is not None:
-                    var += line_of_sight_variance(ref, nb.position, ref_cov)
-                scale = math.sqrt(max(var, 0.0))
-            eps = abs(dist - nb.range) / scale
-            s = math.exp(-eps * eps / two_lam_sq)
-            residuals[nb.id] = eps
-            scores[nb.id] = s
-            if cfg.enabled:
-                sbar = cfg.eta * self._sbar.get(nb.id, cfg.initial) + (1.0 - cfg.eta) * s
-                self._sbar[nb.id] = sbar
-            else:
-                sbar = 1.0
-            smoothed[nb.id] = sbar
-            if by_nis:
-                nbar = (cfg.nis_eta * self._nbar.get(nb.id, 1.0)
-                        + (1.0 - cfg.nis_eta) * eps * eps)
-                self._nbar[nb.id] = nbar
-                nis[nb.id] = nbar
-                bad = nbar > cfg.nis_limit
-                if by_mean:
-                    trace = 0.0
-                    if full:
-                        for cov in (nb.covariance, ref_cov):
-                            if cov is not None:
-                                trace += float(np.trace(cov))
-                    los = var - nb.range_sigma**2  # the positions' part of the scale
-                    e = float(signed_residual(nb.range, dist, trace, los, scale))
-                    mbar = (cfg.nis_eta * self._mbar.get(nb.id, 0.0)
-                            + (1.0 - cfg.nis_eta) * e)
-                    self._mbar[nb.id] = mbar
-                    mean[nb.id] = mbar
-                    bad = bad or bool(mean_flags(mbar, scale, cfg))
-            else:
-                bad = cfg.enabled and sbar < cfg.s_min
-            if bad:
-                flagged.add(nb.id)
-                weights[nb.id] = 0.0
-            elif cfg.weight_rule == "gate":
-                weights[nb.id] = 1.0
-            else:
-                weights[nb.id] = nb.weight * sbar
-        return TrustUpdate(residuals, scores, smoothed, weights, frozenset(flagged), nis, mean)
-
-
+        return TrustUpdate(
+            keyed(out.residual), keyed(out.score), keyed(out.smoothed), keyed(out.weight),
+            frozenset(nid for c, nid in enumerate(ids) if out.flagged[row, c]),
+            keyed(out.nis) if by_nis else {},
+            keyed(out.mean) if by_nis and np.isfinite(cfg.mean_limit) else {})

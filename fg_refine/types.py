@@ -6,7 +6,7 @@ Instances are immutable; their arrays are read-only float64 copies of what was p
 
 from __future__ import annotations
 
-from collections.abc import Hashable
+from collections.abc import Hashable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,7 +14,7 @@ import numpy as np
 from . import _validation as v
 from .errors import FgRefineError
 
-__all__ = ["NeighbourId", "Prior", "Neighbour", "RefinedState"]
+__all__ = ["NeighbourId", "Prior", "Neighbour", "RefinedState", "Velocity", "check_neighbours"]
 
 NeighbourId = int | str
 
@@ -155,6 +155,38 @@ class RefinedState:
     used: tuple[NeighbourId, ...] = field(default_factory=tuple)
     cost: float = 0.0
 
+    @classmethod
+    def of_result(cls, result, row: int, neighbours) -> RefinedState:
+        """Row ``row`` of a solver result (fg_refine.solver.BatchResult) whose columns are
+        ``neighbours``, as read-only arrays."""
+        pos = result.position[row].copy()
+        cov = result.covariance[row].copy()
+        pos.flags.writeable = False
+        cov.flags.writeable = False
+        used = tuple(nb.id for k, nb in enumerate(neighbours) if result.used[row, k])
+        return cls(pos, cov, int(result.iterations[row]), bool(result.converged[row]), used,
+                   float(result.cost[row]))
+
     def as_prior(self, low_confidence: bool = False) -> Prior:
         """This state as a :class:`Prior` (e.g. to carry it to the next epoch)."""
         return Prior(self.position, self.covariance, low_confidence)
+
+
+def check_neighbours(neighbours: Iterable[Neighbour], name: str = "neighbours") -> list[Neighbour]:
+    """The neighbours as a list, refusing non-Neighbour items and duplicate ids."""
+    if isinstance(neighbours, Neighbour):
+        raise FgRefineError(f"{name} must be a sequence of Neighbour, got a single Neighbour")
+    try:
+        items = list(neighbours)
+    except TypeError:
+        raise FgRefineError(
+            f"{name} must be a sequence of Neighbour, got {neighbours!r}"
+        ) from None
+    seen: set = set()
+    for k, nb in enumerate(items):
+        if not isinstance(nb, Neighbour):
+            raise FgRefineError(f"{name}[{k}] must be a Neighbour, got {nb!r}")
+        if nb.id in seen:
+            raise FgRefineError(f"{name} has duplicate id {nb.id!r}; ids must be unique")
+        seen.add(nb.id)
+    return items

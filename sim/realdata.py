@@ -351,7 +351,7 @@ def replay_plaza(data: PlazaData, method: str = "default", range_sigma_m: float 
         cfg = cfg.replace(refine=cfg.refine.replace(kernel=kernel))
     # the prior is odometry propagated from the previous state already: no second fusion with it
     # and no motion model of the node's own
-    cfg = cfg.replace(max_age_s=math.inf, fuse_previous=False, motion_model="random_walk")
+    cfg = cfg.replace(max_age_s=math.inf, motion=fr.Static())
     drp, gt = data.drp, data.gt  # the file's dead-reckoned path is the odometry
     # odometry distance travelled up to each DRp row (DR row k ends at DRp row k + 1)
     odo_m = np.r_[0.0, np.cumsum(data.dr[:, 1])][:drp.shape[0]]

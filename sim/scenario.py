@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, make_dataclass
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any, get_args, get_type_hints
 
 from fg_refine import FgRefineError
 
@@ -223,109 +223,123 @@ class Adversary:
         _num("adversary.report_sigma_m", self.report_sigma_m, low=0.0, low_open=True)
 
 
-@dataclass(frozen=True)
-class Refine:
-    """The estimator every UAV runs: ``preset`` (``paper`` or ``default``) and whether trust
-    (Algorithm 3) is on; ``trust = false`` is the "no trust" arm (omega = q). The other keys,
-    when given, override the preset's value of the same fg_refine option (empty strings and -1
-    leave the preset's):
+#: Node options that a scenario sets in [links] (and the epoch length, from [world]).
+_LINK_KEYS = ("max_neighbours", "min_quality", "max_age_s")
 
-    - RefineConfig: ``kernel``, ``neighbour_uncertainty``, ``unreported_variance_m2``,
-      ``fusion`` ("independent" or "covariance_intersection");
-    - TrustConfig: ``residual_scale``, ``trust_flag_rule`` (flag_rule), ``trust_lambda`` (lam),
-      ``trust_eta`` (eta), ``trust_initial`` (initial), ``trust_nis_eta``, ``trust_nis_limit``,
-      ``trust_mean_limit`` (mean_limit; inf for off), ``trust_mean_floor_m`` (mean_floor_m);
-    - NodeConfig: ``gamma_boot`` (>= 1), ``loss_prior``, ``loss_speed_mps``, ``process_speed_mps``,
-      ``neighbour_speed_mps`` (m/s per axis), ``select_unflagged``, ``fuse_previous``
-      ("true" or "false"), ``trust_reference`` ("fix" or "prior"), ``motion_model``
-      ("random_walk" or "constant_velocity"), ``speed_sigma_mps`` (m/s),
-      ``accel_sigma_mps2`` (m/s^2), ``outage_window`` (epochs, >= 0; 0 for off),
-      ``outage_speed_mps`` (m/s), ``neighbour_covariance_scale`` (>= 1);
-    - TrustConfig again: ``trust_weight_rule`` (weight_rule: "quality_score" or "gate").
 
-    Values out of an option's own range are refused by fg_refine when the node is made."""
+def _refine_keys() -> dict[str, tuple[str, str, Any]]:
+    """Every [refine] override key -> (part, field, type), generated from fg_refine's configs:
+    RefineConfig fields by name, TrustConfig fields as ``trust_<field>``, NodeConfig fields by
+    name (less the [links] ones), ``motion_model`` (the motion model's kind) and each motion
+    model's parameters by name (less default_dt_s, which is [world] dt_s)."""
+    import fg_refine as fr
 
-    preset: str = "paper"
-    trust: bool = True
-    kernel: str = ""
-    neighbour_uncertainty: str = ""
-    residual_scale: str = ""
-    loss_prior: str = ""
-    unreported_variance_m2: float = -1.0
-    trust_lambda: float = -1.0
-    trust_eta: float = -1.0
-    trust_initial: float = -1.0
-    trust_flag_rule: str = ""
-    loss_speed_mps: float = -1.0
-    select_unflagged: str = ""
-    fuse_previous: str = ""
-    trust_reference: str = ""
-    process_speed_mps: float = -1.0
-    neighbour_speed_mps: float = -1.0
-    trust_nis_eta: float = -1.0
-    trust_nis_limit: float = -1.0
-    motion_model: str = ""
-    speed_sigma_mps: float = -1.0
-    accel_sigma_mps2: float = -1.0
-    gamma_boot: float = -1.0
-    trust_mean_limit: float = -1.0
-    trust_mean_floor_m: float = -1.0
-    fusion: str = ""
-    outage_window: int = -1
-    outage_speed_mps: float = -1.0
-    trust_weight_rule: str = ""
-    neighbour_covariance_scale: float = -1.0
+    keys: dict[str, tuple[str, str, Any]] = {}
+    for part, klass, prefix, skip in (
+            ("refine", fr.RefineConfig, "", ()), ("trust", fr.TrustConfig, "trust_", ("enabled",)),
+            ("node", fr.NodeConfig, "", ("refine", "trust", "motion", *_LINK_KEYS))):
+        hints = get_type_hints(klass)
+        for f in fields(klass):
+            if f.name not in skip:
+                keys[prefix + f.name] = (part, f.name, hints[f.name])
+    keys["motion_model"] = ("motion", "kind", str)
+    for model in fr.MOTION_MODELS.values():
+        hints = get_type_hints(model)
+        for f in fields(model):
+            if f.name != "default_dt_s":
+                keys[f.name] = ("motion", f.name, hints[f.name])
+    return keys
 
-    def __post_init__(self) -> None:
-        from fg_refine.config import (
-            FLAG_RULES,
-            FUSIONS,
-            KERNELS,
-            MOTION_MODELS,
-            NEIGHBOUR_UNCERTAINTY,
-            RESIDUAL_SCALES,
-            WEIGHT_RULES,
-        )
 
-        _check(isinstance(self.unreported_variance_m2, float | int)
-               and not isinstance(self.unreported_variance_m2, bool)
-               and (self.unreported_variance_m2 >= 0 or self.unreported_variance_m2 == -1.0),
-               "refine.unreported_variance_m2", self.unreported_variance_m2,
-               ">= 0 (or left out for the preset's)")
-        for key, high in (("trust_lambda", math.inf), ("trust_eta", 1.0),
-                          ("trust_initial", 1.0), ("trust_nis_eta", 1.0),
-                          ("trust_nis_limit", math.inf), ("loss_speed_mps", math.inf),
-                          ("process_speed_mps", math.inf), ("neighbour_speed_mps", math.inf),
-                          ("speed_sigma_mps", math.inf), ("accel_sigma_mps2", math.inf),
-                          ("trust_mean_limit", math.inf), ("trust_mean_floor_m", math.inf),
-                          ("outage_speed_mps", math.inf)):
-            value = getattr(self, key)
-            ok = isinstance(value, float | int) and not isinstance(value, bool) and (
-                value == -1.0 or 0.0 <= value <= high)
-            _check(ok, f"refine.{key}", value, f"in [0, {high}] (or left out for the preset's)")
-        for key in ("gamma_boot", "neighbour_covariance_scale"):
-            value = getattr(self, key)
-            _check(isinstance(value, float | int) and not isinstance(value, bool)
-                   and (value >= 1.0 or value == -1.0), f"refine.{key}", value,
-                   ">= 1 (or left out for the preset's)")
-        _check(isinstance(self.outage_window, int) and not isinstance(self.outage_window, bool)
-               and self.outage_window >= -1, "refine.outage_window", self.outage_window,
-               "an integer >= 0 (or left out for the preset's)")
-        _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
-        _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
-        for key, options in (("kernel", KERNELS), ("neighbour_uncertainty", NEIGHBOUR_UNCERTAINTY),
-                             ("residual_scale", RESIDUAL_SCALES),
-                             ("trust_flag_rule", FLAG_RULES),
-                             ("select_unflagged", ("true", "false")),
-                             ("fuse_previous", ("true", "false")),
-                             ("trust_reference", ("fix", "prior")),
-                             ("motion_model", MOTION_MODELS),
-                             ("fusion", FUSIONS),
-                             ("trust_weight_rule", WEIGHT_RULES),
-                             ("loss_prior", ("scale", "motion"))):
-            value = getattr(self, key)
-            _check(value == "" or value in options, f"refine.{key}", value,
-                   "one of " + ", ".join(options) + " (or left out for the preset's)")
+REFINE_KEYS = _refine_keys()
+
+
+def _check_type(key: str, value: Any, hint: Any) -> Any:
+    """A TOML value for a config field of type ``hint`` (TOML integers where floats go)."""
+    kinds = get_args(hint) or (hint,)
+    if isinstance(value, bool):
+        _check(bool in kinds, key, value, f"of type {hint}")
+        return value
+    if isinstance(value, int) and float in kinds and int not in kinds:
+        return float(value)
+    _check(isinstance(value, tuple(k for k in kinds if isinstance(k, type))), key, value,
+           f"of type {getattr(hint, '__name__', hint)}")
+    return value
+
+
+def _refine_post_init(self) -> None:
+    _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
+    _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
+    for key, (_, _, hint) in REFINE_KEYS.items():
+        value = getattr(self, key)
+        if value is not None:
+            object.__setattr__(self, key, _check_type(f"refine.{key}", value, hint))
+    try:
+        self.node_config(Links(), 1.0)
+    except FgRefineError as exc:
+        raise ScenarioError(f"refine: {exc}") from None
+
+
+def _node_config(self, links: Links, dt_s: float):
+    """The NodeConfig every honest UAV runs: the preset with this section's overrides, trust
+    on or off, the [links] budget, quality floor and message age, and the epoch length."""
+    import fg_refine as fr
+
+    base = fr.NodeConfig.paper() if self.preset == "paper" else fr.NodeConfig()
+    parts: dict[str, dict[str, Any]] = {"refine": {}, "trust": {}, "node": {}, "motion": {}}
+    for key, (part, name, _) in REFINE_KEYS.items():
+        if getattr(self, key) is not None:
+            parts[part][name] = getattr(self, key)
+    if self.trust:
+        trust = base.trust.replace(**parts["trust"])
+    else:
+        extra = sorted(set(parts["trust"]) - {"weight_rule"})
+        if extra:
+            raise ScenarioError(f"refine.trust_{extra[0]} does nothing with trust = false")
+        trust = fr.TrustConfig.disabled(parts["trust"].get("weight_rule",
+                                                           base.trust.weight_rule))
+    return base.replace(refine=base.refine.replace(**parts["refine"]), trust=trust,
+                        motion=_motion(base.motion, parts["motion"], dt_s),
+                        max_neighbours=links.max_neighbours, min_quality=links.min_quality,
+                        max_age_s=links.max_age_s, **parts["node"])
+
+
+def _motion(base, params: dict[str, Any], dt_s: float):
+    """The preset's motion model, or the one ``params["kind"]`` names, with params applied."""
+    import fg_refine as fr
+
+    kind = params.pop("kind", base.kind)
+    _check(kind in fr.MOTION_MODELS, "refine.motion_model", kind,
+           "one of " + ", ".join(fr.MOTION_MODELS))
+    klass = fr.MOTION_MODELS[kind]
+    own = {f.name for f in fields(klass)}
+    for name in params:
+        _check(name in own, f"refine.{name}", params[name],
+               f"left out: it is not a parameter of motion_model {kind!r}")
+    if "default_dt_s" in own:
+        params = {**params, "default_dt_s": dt_s}
+    return (base if type(base) is klass else klass()).replace(**params)
+
+
+_REFINE_DOC = """The estimator every UAV runs: ``preset`` (``paper`` or ``default``) and whether
+    trust (Algorithm 3) is on; ``trust = false`` is the "no trust" arm (omega = q, or 1 with the gate
+    weight rule). Every other key overrides the preset's value of one fg_refine option; the
+    keys are generated from the config dataclasses (``REFINE_KEYS``): RefineConfig fields by
+    name (``kernel``, ``fusion``, ...), TrustConfig fields as ``trust_<field>``
+    (``trust_flag_rule``, ``trust_lam``, ...), NodeConfig fields by name (``gamma_boot``,
+    ``select_unflagged``, ...), ``motion_model`` (``static``, ``random_walk`` or
+    ``constant_velocity``) and the motion model's parameters (``gamma_loss``,
+    ``process_speed_mps``, ``loss_speed_mps``, ``speed_sigma_mps``, ``accel_sigma_mps2``).
+    A key left out takes the preset's value; a value fg_refine refuses (out of range, or a knob
+    that does nothing in the resulting configuration) is an error naming it."""
+
+Refine = make_dataclass(
+    "Refine",
+    [("preset", str, field(default="paper")), ("trust", bool, field(default=True))]
+    + [(key, hint | None, field(default=None)) for key, (_, _, hint) in REFINE_KEYS.items()],
+    frozen=True,
+    namespace={"__post_init__": _refine_post_init, "node_config": _node_config,
+               "__module__": __name__, "__doc__": _REFINE_DOC})
 
 
 _SECTIONS = {"world": World, "motion": Motion, "fixes": Fixes, "links": Links,
@@ -355,6 +369,15 @@ class Scenario:
             name: {**asdict(getattr(self, name)), **values} for name, values in changes.items()
         }}, source="with_()")
 
+    def with_trust(self, on: bool) -> Scenario:
+        """The trust arm (``on``) or the no-trust arm of this scenario: the latter turns trust
+        off and drops the trust overrides that then do nothing (all but the weight rule)."""
+        if on:
+            return self.with_(refine={"trust": True})
+        cleared = {key: None for key, (part, name, _) in REFINE_KEYS.items()
+                   if part == "trust" and name != "weight_rule"}
+        return self.with_(refine={"trust": False, **cleared})
+
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return {name: asdict(getattr(self, name)) for name in _SECTIONS}
 
@@ -379,7 +402,8 @@ class Scenario:
                     raise ScenarioError(f"{source}: unknown key {name}.{key}; "
                                         f"[{name}] has {', '.join(sorted(known))}")
                 # TOML integers are fine where a float is expected
-                if hints[key] is float and isinstance(value, int) and not isinstance(value, bool):
+                if hints.get(key) is float and isinstance(value, int) \
+                        and not isinstance(value, bool):
                     table = {**table, key: float(value)}
             try:
                 sections[name] = klass(**table)
@@ -407,6 +431,8 @@ class Scenario:
         for name in _SECTIONS:
             lines.append(f"[{name}]")
             for key, value in asdict(getattr(self, name)).items():
+                if value is None:  # a [refine] key left to the preset
+                    continue
                 lines.append(f"{key} = {_toml_value(value)}")
             lines.append("")
         return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""The batched solver and the vectorised nodes against the GTSAM path."""
+"""The two solver engines (numpy and GTSAM) against each other, per problem and in the swarm."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ from hypothesis import strategies as st
 
 import fg_refine as fr
 import sim
-from fg_refine.batch import pack, refine_batch, solve_batch
-from fg_refine.swarm import MODE_CODES, Candidates, SwarmNodes
+from fg_refine.batch import refine_batch
+from fg_refine.node import MODE_CODES, Candidates, SwarmNodes
+from fg_refine.solver import pack, refine_problems
 from tests.conftest import random_problem
 
 KINDS = ("typical", "weak", "strong", "far", "zero")
@@ -98,86 +99,120 @@ def test_pack_pads_and_marks_weightless():
            [fr.Neighbour(0, [1.0, 0, 0], 1.0, 0.1), fr.Neighbour(1, [2.0, 0, 0], 1.0, 0.1, 0.0)]]
     problems = pack(priors, nbs)
     assert problems.weights.tolist() == [[1.0, 0.0], [1.0, 0.0]]
-    res = solve_batch(problems)
+    res = refine_problems(problems, fr.RefineConfig())
     assert res.used.tolist() == [[True, False], [True, False]]
     with pytest.raises(fr.FgRefineError, match="same length"):
         pack(priors, nbs[:1])
 
 
-def test_swarm_nodes_match_uav_nodes_over_epochs():
-    """Algorithm 2 + 3 + 1 vectorised vs one UavNode per UAV, on a scripted 12-epoch world."""
+NODE_CONFIGS = {
+    "paper": fr.NodeConfig.paper(),
+    "default": fr.NodeConfig(),
+    "no-trust": fr.NodeConfig(trust=fr.TrustConfig.disabled(), max_neighbours=3,
+                              min_quality=0.3, sigma_max_m2=40.0),
+    "score": fr.NodeConfig(trust=fr.TrustConfig(flag_rule="score")),
+    "tight-nis": fr.NodeConfig(max_neighbours=3, trust=fr.TrustConfig(nis_limit=1.5)),
+    "static": fr.NodeConfig(neighbour_speed_mps=1.5, motion=fr.Static(gamma_loss=30.0)),
+    "random-walk": fr.NodeConfig(motion=fr.RandomWalk(process_speed_mps=0.7),
+                                 trust=fr.TrustConfig(weight_rule="quality_score")),
+    "cv-mean": fr.NodeConfig(motion=fr.ConstantVelocity(accel_sigma_mps2=0.8),
+                             trust=fr.TrustConfig(mean_limit=0.7)),
+    "huber-ci": fr.NodeConfig(refine=fr.RefineConfig(
+        kernel="huber", unreported_variance_m2=100.0, fusion="covariance_intersection")),
+}
+
+
+def _scripted_world(rng, b=40, c=7, epochs=12):
+    """Epochs of a scripted world: fixes (some missing, some low-confidence) and candidate
+    messages (random ids, qualities, stale stamps, liars, reported covariances or none)."""
+    truth = rng.uniform(0, 40, (b, 3))
+    for t in range(epochs):
+        avail = rng.random(b) > 0.2
+        low = rng.random(b) < 0.3
+        fcov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0) * \
+            rng.uniform(0.5, 4, b)[:, None, None]
+        fpos = truth + rng.normal(0, 2, (b, 3))
+        count = rng.integers(0, c + 1, b)
+        ids = np.full((b, c), -1)
+        for k in range(b):
+            ids[k, :count[k]] = rng.choice(100, count[k], replace=False)
+        pos = truth[:, None, :] + rng.normal(0, 8, (b, c, 3))
+        d = np.linalg.norm(pos - truth[:, None, :], axis=2)
+        liar = rng.random((b, c)) < 0.2
+        rng_m = np.abs(d + rng.normal(0, 0.5, (b, c)) + liar * 6.0)
+        sig = 0.5 + 0.02 * d
+        q = rng.uniform(0, 1, (b, c))
+        stamp = np.where(rng.random((b, c)) < 0.1, t - 5.0, t - 1.0)
+        a = rng.normal(size=(b, c, 3, 3))
+        ccov = np.einsum("bkij,bklj->bkil", a, a) + 0.1 * np.eye(3)
+        reported = rng.random((b, c)) < 0.7
+        ccov_in = np.where(reported[..., None, None], ccov, np.nan)
+        yield t, (avail, fpos, fcov, low), Candidates(ids, pos, rng_m, sig, q, stamp, ccov_in), \
+            count
+
+
+@pytest.mark.parametrize("name", list(NODE_CONFIGS))
+def test_uav_node_is_the_swarm_node_for_one_row(name):
+    """UavNode (Neighbour objects, one row) against the same rows of one SwarmNodes: the same
+    code, so every output is equal (to rounding), whatever order the messages come in."""
+    config = NODE_CONFIGS[name]
     rng = np.random.default_rng(4)
-    b, c, epochs = 40, 7, 12
-    for config in (fr.NodeConfig.paper(), fr.NodeConfig(), fr.NodeConfig(
-            trust=fr.TrustConfig(enabled=False), no_neighbour_rule="prior", max_neighbours=3,
-            min_quality=0.3, sigma_max_m2=40.0), fr.NodeConfig(
-            refine=fr.RefineConfig(neighbour_uncertainty="inflate"),
-            trust=fr.TrustConfig(residual_scale="full", flag_rule="score")),
-            fr.NodeConfig(max_neighbours=3, trust=fr.TrustConfig(nis_limit=1.5)),
-            fr.NodeConfig(trust_reference="prior", process_speed_mps=0.7,
-                          neighbour_speed_mps=1.5, loss_prior="scale",
-                          motion_model="random_walk"),
-            fr.NodeConfig(motion_model="random_walk",
-                          trust=fr.TrustConfig(weight_rule="quality_score")),
-            fr.NodeConfig(motion_model="constant_velocity", accel_sigma_mps2=0.8,
-                          trust=fr.TrustConfig(mean_limit=0.7)),
-            fr.NodeConfig(outage_window=2, outage_speed_mps=3.0, motion_model="random_walk"),
-            fr.NodeConfig(neighbour_covariance_scale=4.0, neighbour_speed_mps=3.0),
-            fr.NodeConfig(outage_window=4, trust=fr.TrustConfig(weight_rule="gate"),
-                          motion_model="random_walk",
-                          refine=fr.RefineConfig(kernel="huber"))):
-        truth = rng.uniform(0, 40, (b, 3))
-        init_cov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
-        init = truth + rng.normal(0, 2, (b, 3))
-        swarm = SwarmNodes(config, init, init_cov, id_space=100)
-        nodes = [fr.UavNode(config, initial=fr.Prior(init[k], init_cov[k])) for k in range(b)]
-        for t in range(epochs):
-            avail = rng.random(b) > 0.2
-            low = rng.random(b) < 0.3
-            fcov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0) * \
-                rng.uniform(0.5, 4, b)[:, None, None]
-            fpos = truth + rng.normal(0, 2, (b, 3))
-            count = rng.integers(0, c + 1, b)
-            ids = np.full((b, c), -1)
-            for k in range(b):
-                ids[k, :count[k]] = rng.choice(100, count[k], replace=False)
-            pos = truth[:, None, :] + rng.normal(0, 8, (b, c, 3))
-            d = np.linalg.norm(pos - truth[:, None, :], axis=2)
-            liar = rng.random((b, c)) < 0.2
-            rng_m = np.abs(d + rng.normal(0, 0.5, (b, c)) + liar * 6.0)
-            sig = 0.5 + 0.02 * d
-            q = rng.uniform(0, 1, (b, c))
-            stamp = np.where(rng.random((b, c)) < 0.1, t - 5.0, t - 1.0)
-            a = rng.normal(size=(b, c, 3, 3))
-            ccov = np.einsum("bkij,bklj->bkil", a, a) + 0.1 * np.eye(3)
-            reported = rng.random((b, c)) < 0.7
-            ccov_in = np.where(reported[..., None, None], ccov, np.nan)
-            out = swarm.step(avail, fpos, fcov, low,
-                             Candidates(ids, pos, rng_m, sig, q, stamp, ccov_in), now=float(t))
-            for k in range(b):
-                nbs = [fr.Neighbour(int(ids[k, m]), pos[k, m], rng_m[k, m], sig[k, m], q[k, m],
-                                    covariance=ccov[k, m] if reported[k, m] else None,
-                                    stamp=stamp[k, m]) for m in range(count[k])]
-                fix = fr.Prior(fpos[k], fcov[k], bool(low[k])) if avail[k] else None
-                ref = nodes[k].step(fix, nbs, now=float(t))
-                assert out.mode[k] == MODE_CODES[ref.mode]
-                assert [i for i in out.selected[k] if i >= 0] == list(ref.selected)
-                flagged = {int(i) for i, f in zip(out.selected[k], out.flagged[k], strict=True)
-                           if f}
-                assert flagged <= set(ref.flagged)
-                assert [i for i in out.checked[k] if i >= 0] == list(ref.checked)
-                assert {int(i) for i, f in zip(out.checked[k], out.checked_flagged[k],
-                                               strict=True) if f} == set(ref.flagged)
-                for i, w in zip(out.selected[k], out.weight[k], strict=True):
-                    if i >= 0:
-                        assert w == pytest.approx(ref.weights[int(i)], rel=1e-6, abs=1e-12)
-                assert out.n_used[k] == len(ref.state.used)
-                # unconverged default solves drift apart by up to a few micrometres (see above);
-                # after repeated losses (covariance x 200 each) the prior is so weak that such
-                # drifts move the covariance of the unobserved direction by up to 1e-3 relative
-                np.testing.assert_allclose(out.position[k], ref.state.position, atol=1e-4)
-                np.testing.assert_allclose(out.covariance[k], ref.state.covariance, rtol=1e-3,
-                                           atol=1e-7 * np.abs(ref.state.covariance).max())
+    b = 40
+    init_cov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
+    init = rng.uniform(0, 40, (b, 3))
+    swarm = SwarmNodes(config, init, init_cov, id_space=100)
+    nodes = [fr.UavNode(config, initial=fr.Prior(init[k], init_cov[k]), engine="batch")
+             for k in range(b)]
+    for t, (avail, fpos, fcov, low), cand, count in _scripted_world(rng, b):
+        out = swarm.step(avail, fpos, fcov, low, cand, now=float(t))
+        for k in range(b):
+            order = rng.permutation(count[k])  # message order must not matter
+            nbs = [fr.Neighbour(int(cand.ids[k, m]), cand.position[k, m], cand.range[k, m],
+                                cand.sigma[k, m], cand.quality[k, m],
+                                covariance=None if np.isnan(cand.covariance[k, m, 0, 0])
+                                else cand.covariance[k, m], stamp=cand.stamp[k, m])
+                   for m in order]
+            fix = fr.Prior(fpos[k], fcov[k], bool(low[k])) if avail[k] else None
+            ref = nodes[k].step(fix, nbs, now=float(t))
+            assert out.mode[k] == MODE_CODES[ref.mode]
+            assert [i for i in out.selected[k] if i >= 0] == list(ref.selected)
+            assert [i for i in out.checked[k] if i >= 0] == list(ref.checked)
+            assert {int(i) for i, f in zip(out.checked[k], out.checked_flagged[k],
+                                           strict=True) if f} == set(ref.flagged)
+            for i, w in zip(out.selected[k], out.weight[k], strict=True):
+                if i >= 0:
+                    assert w == pytest.approx(ref.weights[int(i)], rel=1e-12, abs=1e-15)
+            assert out.n_used[k] == len(ref.state.used)
+            np.testing.assert_allclose(out.position[k], ref.state.position, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(out.covariance[k], ref.state.covariance, rtol=1e-9,
+                                       atol=1e-12)
+
+
+@pytest.mark.parametrize("name", list(NODE_CONFIGS))
+def test_engines_agree_in_the_swarm(name):
+    """One SwarmNodes on the numpy engine and one on GTSAM, fed the same world for 12 epochs:
+    the same selections, flags and modes, and converged solves within 1e-8 m of each other."""
+    config = NODE_CONFIGS[name]
+    rng = np.random.default_rng(7)
+    b = 40
+    init_cov = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
+    init = rng.uniform(0, 40, (b, 3))
+    numpy_nodes = SwarmNodes(config, init, init_cov, id_space=100, engine="batch")
+    gtsam_nodes = SwarmNodes(config, init, init_cov, id_space=100, engine="gtsam")
+    solved = 0
+    for t, fix, cand, _ in _scripted_world(rng, b):
+        a = numpy_nodes.step(*fix, cand, now=float(t))
+        g = gtsam_nodes.step(*fix, cand, now=float(t))
+        np.testing.assert_array_equal(a.mode, g.mode)
+        np.testing.assert_array_equal(a.selected, g.selected)
+        np.testing.assert_array_equal(a.checked_flagged, g.checked_flagged)
+        np.testing.assert_array_equal(a.iterations, g.iterations)
+        ok = a.converged & g.converged & (a.iterations > 0)
+        solved += int(ok.sum())
+        np.testing.assert_allclose(a.position[ok], g.position[ok], rtol=0, atol=1e-8)
+        scale = np.abs(g.covariance[ok]).max(axis=(1, 2))[:, None, None]
+        assert np.all(np.abs(a.covariance[ok] - g.covariance[ok]) <= 1e-8 * scale)
+    assert solved > 100
 
 
 @pytest.mark.parametrize("preset", ["paper", "default"])

@@ -153,7 +153,7 @@ def test_spread_of_reproductions(tmp_path):
 
 def test_compare_writes_one_column_per_variant(tmp_path):
     variant = tmp_path / "motion.toml"
-    variant.write_text('[refine]\npreset = "default"\nloss_prior = "motion"\n')
+    variant.write_text('[refine]\npreset = "default"\nmotion_model = "random_walk"\n')
     cfg = tmp_path / "short.toml"
     cfg.write_text("[world]\nepochs = 12\n")
     res = fg("compare", "--presets", "paper", "--variants", str(variant), "--config", str(cfg),

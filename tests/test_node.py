@@ -18,7 +18,7 @@ def honest(truth_me, j, pos, sigma=0.3, q=0.8, rng=None, stamp=None):
 
 
 def test_loss_uses_previous_state_inflated_by_gamma_loss():
-    cfg = fr.NodeConfig(loss_prior="scale", gamma_loss=200.0, motion_model="random_walk")
+    cfg = fr.NodeConfig(motion=fr.Static(gamma_loss=200.0))
     node = fr.UavNode(cfg, initial=fr.Prior([1.0, 2.0, 3.0], COV))
     step = node.step(None, [])
     assert step.mode == "loss"
@@ -75,7 +75,8 @@ def test_spoofer_is_flagged_and_excluded_and_trust_beats_no_trust(flag_rule):
     errors = {}
     for enabled in (True, False):
         # neighbours report no covariance here; the core's RefineConfig takes them as exact
-        cfg = fr.NodeConfig(trust=fr.TrustConfig(enabled=enabled, flag_rule=flag_rule),
+        trust = fr.TrustConfig(flag_rule=flag_rule) if enabled else fr.TrustConfig.disabled()
+        cfg = fr.NodeConfig(trust=trust,
                             refine=fr.RefineConfig())
         node = fr.UavNode(cfg, initial=fr.Prior(truth, COV))
         rng = np.random.default_rng(5)
@@ -114,20 +115,19 @@ def test_stale_messages_are_dropped_and_budget_applies():
 
 def test_state_persists_between_steps():
     truth = np.array([1.0, 1.0, 1.0])
-    node = fr.UavNode(fr.NodeConfig(loss_prior="scale", motion_model="random_walk"),
-                      initial=fr.Prior(truth, COV))
+    node = fr.UavNode(fr.NodeConfig(motion=fr.Static()), initial=fr.Prior(truth, COV))
     nbs = [honest(truth, j, truth + d) for j, d in enumerate(np.eye(3) * 6)]
     first = node.step(fr.Prior(truth + 1.0, COV), nbs)
-    assert node.state is first.state
+    np.testing.assert_array_equal(node.state.position, first.state.position)
+    np.testing.assert_array_equal(node.state.covariance, first.state.covariance)
     second = node.step(None, nbs)
     np.testing.assert_array_equal(second.prior.position, first.state.position)
     np.testing.assert_allclose(second.prior.covariance, 200.0 * first.state.covariance)
 
 
 def test_motion_loss_prior_grows_additively_with_elapsed_time():
-    cfg = fr.NodeConfig(loss_prior="motion", loss_speed_mps=2.0, fuse_previous=False,
-                        motion_model="random_walk")
-    node = fr.UavNode(cfg, initial=fr.Prior([1.0, 2.0, 3.0], COV))
+    cfg = fr.NodeConfig(motion=fr.RandomWalk(loss_speed_mps=2.0))
+    node = fr.UavNode(cfg)  # no state before: the first fix is not fused with anything
     node.step(fr.Prior([1.0, 2.0, 3.0], COV), [], now=10.0)
     step = node.step(None, [], now=12.5)  # 2.5 s without a fix at 2 m/s per axis
     np.testing.assert_allclose(step.prior.covariance, COV + 25.0 * np.eye(3))
@@ -158,14 +158,12 @@ def test_select_unflagged_checks_every_fresh_message_and_gives_the_budget_to_unf
 
 def test_default_and_paper_presets_differ_only_where_documented():
     d, p = fr.NodeConfig(), fr.NodeConfig.paper()
-    assert (d.loss_prior, d.select_unflagged, p.loss_prior, p.select_unflagged) == (
-        "motion", True, "scale", False)
-    assert (d.fuse_previous, d.neighbour_speed_mps, p.fuse_previous, p.neighbour_speed_mps) == (
-        True, 10.0, False, 0.0)
-    assert (d.process_speed_mps, d.trust.weight_rule, p.trust.weight_rule) == (
-        1.95, "gate", "quality_score")
-    assert d.outage_window == p.outage_window == 0
-    assert d.trust_reference == p.trust_reference == "fix"
+    assert (d.select_unflagged, p.select_unflagged) == (True, False)
+    assert (d.neighbour_speed_mps, p.neighbour_speed_mps) == (10.0, 0.0)
+    assert d.motion == fr.ConstantVelocity(speed_sigma_mps=2.0, accel_sigma_mps2=0.49)
+    assert p.motion == fr.Static(gamma_loss=200.0)
+    assert (d.gamma_boot, p.gamma_boot) == (1.0, 50.0)
+    assert (d.trust.weight_rule, p.trust.weight_rule) == ("gate", "quality_score")
     assert (d.trust.flag_rule, d.trust.residual_scale) == ("nis", "full")
     assert (p.trust.flag_rule, p.trust.residual_scale) == ("score", "range")
     assert d.refine.neighbour_uncertainty == "inflate" and d.refine.unreported_variance_m2 == 100
@@ -177,8 +175,7 @@ def test_default_and_paper_presets_differ_only_where_documented():
 def test_fuse_previous_is_a_kalman_update_by_hand():
     # previous state 0 with covariance I; 1 s at 2 m/s per axis: P = I + 4 I = 5 I.
     # fix at (6, 0, 0) with covariance 5 I: K = 1/2, prior (3, 0, 0), covariance 2.5 I.
-    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0, gamma_boot=50.0,
-                        motion_model="random_walk")
+    cfg = fr.NodeConfig(motion=fr.RandomWalk(process_speed_mps=2.0), gamma_boot=50.0)
     node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
     prior, mode = node.bootstrap_prior(fr.Prior([6.0, 0.0, 0.0], 5.0 * np.eye(3)), dt_s=1.0)
     assert mode == "fix"
@@ -216,25 +213,8 @@ def test_neighbour_speed_grows_reported_covariance_with_message_age():
     np.testing.assert_allclose(got.position, want.position, atol=1e-12)
 
 
-def test_neighbour_covariance_scale_multiplies_before_the_age_growth():
-    truth = np.zeros(3)
-    cfg = fr.NodeConfig(neighbour_speed_mps=1.5, neighbour_covariance_scale=3.0,
-                        refine=fr.RefineConfig(), trust=fr.TrustConfig(enabled=False))
-    cov = np.diag([1.0, 2.0, 3.0])
-    nb = fr.Neighbour(1, [5.0, 1.0, 0], 5.0, 0.5, 1.0, covariance=cov, stamp=9.0)
-    prior = fr.Prior(truth, np.eye(3))
-    got = fr.UavNode(cfg).step(prior, [nb], now=10.0).state
-    # kappa Sigma_j + (1.5 m/s * 1 s)^2 I, the same as reporting that covariance
-    want = fr.refine_uav(prior, [nb.with_covariance(3.0 * cov + 2.25 * np.eye(3))])
-    np.testing.assert_allclose(got.covariance, want.covariance, atol=1e-12)
-    np.testing.assert_allclose(got.position, want.position, atol=1e-12)
-    with pytest.raises(fr.FgRefineError, match="neighbour_covariance_scale"):
-        fr.NodeConfig(neighbour_covariance_scale=0.5)
-
-
 def test_velocity_replaces_the_random_walk_by_hand():
-    cfg = fr.NodeConfig(fuse_previous=True, process_speed_mps=2.0, loss_prior="motion",
-                        motion_model="random_walk")
+    cfg = fr.NodeConfig(motion=fr.RandomWalk(process_speed_mps=2.0))
     node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
     vel = fr.Velocity([1.0, -2.0, 0.5], 0.04 * np.eye(3))
     # a lost fix, 2 s: (0 + 2 v, I + 4 * 0.04 I)
@@ -259,15 +239,13 @@ def test_velocity_replaces_the_random_walk_by_hand():
 
 @pytest.mark.parametrize("motion_model", ["random_walk", "constant_velocity"])
 def test_swarm_nodes_match_uav_nodes_with_a_velocity_sensor(motion_model):
-    from fg_refine.swarm import Candidates, SwarmNodes
-
     rng = np.random.default_rng(8)
     b, c = 25, 5
-    cfg = fr.NodeConfig(motion_model=motion_model)
+    cfg = fr.NodeConfig(motion=fr.MOTION_MODELS[motion_model]())
     truth = rng.uniform(0, 40, (b, 3))
     cov0 = np.repeat(np.diag([4.0, 4.0, 9.0])[None], b, axis=0)
     init = truth + rng.normal(0, 2, (b, 3))
-    swarm = SwarmNodes(cfg, init, cov0, id_space=100)
+    swarm = fr.SwarmNodes(cfg, init, cov0, id_space=100, engine="gtsam")
     nodes = [fr.UavNode(cfg, initial=fr.Prior(init[k], cov0[k])) for k in range(b)]
     for t in range(8):
         v = rng.normal(0, 1, (b, 3))
@@ -284,26 +262,29 @@ def test_swarm_nodes_match_uav_nodes_with_a_velocity_sensor(motion_model):
         stamp = np.full((b, c), t - 1.0)
         ccov = np.repeat(np.repeat(np.eye(3)[None, None], c, 1), b, 0)
         out = swarm.step(avail, fpos, cov0, np.zeros(b, bool),
-                         Candidates(ids, pos, rng_m, sig, q, stamp, ccov), now=float(t),
+                         fr.Candidates(ids, pos, rng_m, sig, q, stamp, ccov), now=float(t),
                          velocity=vm, velocity_cov=vcov)
         for k in range(b):
             nbs = [fr.Neighbour(int(ids[k, m]), pos[k, m], rng_m[k, m], sig[k, m], q[k, m],
                                 covariance=ccov[k, m], stamp=stamp[k, m]) for m in range(c)]
             fix = fr.Prior(fpos[k], cov0[k]) if avail[k] else None
             ref = nodes[k].step(fix, nbs, now=float(t), velocity=fr.Velocity(vm[k], vcov[k]))
-            np.testing.assert_allclose(out.position[k], ref.state.position, atol=1e-6)
-            np.testing.assert_allclose(out.covariance[k], ref.state.covariance, rtol=1e-5,
-                                       atol=1e-9)
+            np.testing.assert_allclose(out.position[k], ref.state.position, atol=1e-9)
+            np.testing.assert_allclose(out.covariance[k], ref.state.covariance, rtol=1e-9,
+                                       atol=1e-12)
 
 
-CV = dict(motion_model="constant_velocity", speed_sigma_mps=1.0, accel_sigma_mps2=0.5)
+CV = dict(speed_sigma_mps=1.0, accel_sigma_mps2=0.5)
 
 
 def test_constant_velocity_prior_by_hand():
     # state 0 with covariance I, velocity unknown (1 m/s per axis); 2 s at sigma_a = 0.5:
     # P_pp = I + 4 * 1 I + 0.25 * 16 / 4 I = 6 I, the fix (4, 0, 0) with 6 I: the midpoint
-    cfg = fr.NodeConfig(**CV)
+    cfg = fr.NodeConfig(motion=fr.ConstantVelocity(**CV))
     node = fr.UavNode(cfg, initial=fr.Prior([0.0, 0.0, 0.0], np.eye(3)))
+    before = node.velocity  # the prior: at rest, 1 m/s per axis
+    np.testing.assert_array_equal(before.velocity, np.zeros(3))
+    np.testing.assert_array_equal(before.covariance, np.eye(3))
     prior, mode = node.bootstrap_prior(None, dt_s=2.0)
     assert mode == "loss"
     np.testing.assert_allclose(prior.position, np.zeros(3), atol=1e-12)
@@ -312,7 +293,9 @@ def test_constant_velocity_prior_by_hand():
     assert mode == "fix"
     np.testing.assert_allclose(prior.position, [2.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(prior.covariance, 3.0 * np.eye(3), atol=1e-12)
-    assert node.velocity is None  # bootstrap_prior changes nothing
+    after = node.velocity  # bootstrap_prior changes nothing
+    np.testing.assert_array_equal(after.velocity, before.velocity)
+    np.testing.assert_array_equal(after.covariance, before.covariance)
 
 
 def test_constant_velocity_learns_the_velocity():
@@ -320,9 +303,9 @@ def test_constant_velocity_learns_the_velocity():
     # converges to the truth, the random walk's position lags behind it
     v = np.array([1.0, -0.5, 0.2])
     rng = np.random.default_rng(11)
-    cv = fr.UavNode(fr.NodeConfig(**{**CV, "accel_sigma_mps2": 0.05}),
+    cv = fr.UavNode(fr.NodeConfig(motion=fr.ConstantVelocity(**{**CV, "accel_sigma_mps2": 0.05})),
                     initial=fr.Prior(np.zeros(3), np.eye(3)))
-    rw = fr.UavNode(fr.NodeConfig(motion_model="random_walk"),
+    rw = fr.UavNode(fr.NodeConfig(motion=fr.RandomWalk()),
                     initial=fr.Prior(np.zeros(3), np.eye(3)))
     errs_cv, errs_rw = [], []
     for t in range(1, 61):
@@ -363,12 +346,30 @@ def test_conditioning_on_a_position_posterior_is_the_joint_kalman_update():
     np.testing.assert_allclose(np.diag(pp[:3, 3:]), [3.0, 3.0, 3.0])
 
 
-def test_constant_velocity_needs_the_motion_rules():
-    with pytest.raises(fr.FgRefineError, match="constant_velocity"):
-        fr.NodeConfig(motion_model="constant_velocity", fuse_previous=False)
-    with pytest.raises(fr.FgRefineError, match="constant_velocity"):
-        fr.NodeConfig(motion_model="constant_velocity", no_neighbour_rule="fix_or_previous")
-    with pytest.raises(fr.FgRefineError, match="motion_model"):
-        fr.NodeConfig(motion_model="ballistic")
+def test_motion_models_own_their_parameters_and_inert_knobs_are_refused():
+    with pytest.raises(fr.FgRefineError, match="fix_or_previous"):
+        fr.NodeConfig(no_neighbour_rule="fix_or_previous")  # with ConstantVelocity
+    with pytest.raises(fr.FgRefineError, match="NodeConfig.motion must be"):
+        fr.NodeConfig(motion="ballistic")
     with pytest.raises(fr.FgRefineError, match="accel_sigma_mps2"):
-        fr.NodeConfig(accel_sigma_mps2=0.0)
+        fr.ConstantVelocity(accel_sigma_mps2=0.0)
+    with pytest.raises(TypeError):
+        fr.ConstantVelocity(process_speed_mps=2.0)  # not a parameter of that model
+    # a knob that cannot matter is refused, with the setting it would need
+    with pytest.raises(fr.FgRefineError, match=r"neighbour_speed_mps = 3.0 does nothing"):
+        fr.NodeConfig.paper().replace(neighbour_speed_mps=3.0)
+    with pytest.raises(fr.FgRefineError, match=r"TrustConfig.lam = 2.0 does nothing.*sbar"):
+        fr.TrustConfig(lam=2.0)  # nis flags and gate weights never read sbar
+    with pytest.raises(fr.FgRefineError, match=r"TrustConfig.s_min .* flag_rule='score'"):
+        fr.TrustConfig(s_min=0.3)
+    with pytest.raises(fr.FgRefineError, match="TrustConfig.nis_limit"):
+        fr.TrustConfig.paper().replace(nis_limit=3.0)
+    with pytest.raises(fr.FgRefineError, match="trust is disabled"):
+        fr.TrustConfig(enabled=False, residual_scale="range")
+    with pytest.raises(fr.FgRefineError, match="kernel_param"):
+        fr.RefineConfig(kernel_param=2.0)
+    with pytest.raises(fr.FgRefineError, match="unreported_variance_m2"):
+        fr.RefineConfig(neighbour_uncertainty="exact", unreported_variance_m2=1.0)
+    # the same knobs are fine where they act
+    assert fr.TrustConfig(weight_rule="quality_score", lam=2.0).lam == 2.0
+    assert fr.RefineConfig(kernel="huber", kernel_param=2.0).kernel_threshold == 2.0

@@ -20,6 +20,14 @@ TIGHT = fr.RefineConfig(max_iterations=1000, step_tolerance_m=1e-11)
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
 
 
+def graph_of(prior, nbs, config):
+    """fg_refine.graph's GTSAM graph of one refine_uav problem (neighbours of weight > 0)."""
+    active = [nb for nb in nbs if nb.weight > 0]
+    return build_graph(prior.position, prior.covariance, [nb.position for nb in active],
+                       [nb.range for nb in active],
+                       [nb.range_sigma / math.sqrt(nb.weight) for nb in active], config)
+
+
 def hand_normal_matrix(p, prior, nbs):
     """H = Sigma~^-1 + sum_j omega_j u_j u_j^T / sigma_j^2 at p, u_j the unit vector j -> p."""
     h = np.linalg.inv(prior.covariance)
@@ -45,7 +53,7 @@ def test_marginal_covariance_equals_gtsam_marginals_with_neighbours_constrained(
     for _ in range(20):
         _, prior, nbs = random_problem(rng, n_nb=int(rng.integers(1, 7)))
         active = [nb for nb in nbs if nb.weight > 0]
-        graph, values = build_graph(prior, active, DEFAULT)
+        graph, values = graph_of(prior, active, DEFAULT)
         for k, nb in enumerate(active, start=1):
             graph.add(gtsam.NonlinearEqualityPoint3(k, nb.position))
         params = gtsam.GaussNewtonParams()
@@ -219,7 +227,7 @@ def test_unconverged_solve_returns_best_iterate():
     ]
     config = fr.RefineConfig(max_iterations=2)
     state = fr.refine_uav(prior, nbs, config)
-    graph, values = build_graph(prior, nbs, config)
+    graph, values = graph_of(prior, nbs, config)
     start_cost = graph.error(values)
     assert not state.converged
     assert _finite(state)
@@ -313,11 +321,11 @@ def _consistent_problems(n, seed, cov_scale=0.3):
     return out
 
 
-def test_neighbours_as_variables_agree_with_inflation_and_are_consistent():
-    """Two ways to count neighbour uncertainty: inflating the range variance (first order) and
-    neighbours as variables with priors in the graph (GTSAM's optimizer and Marginals)."""
+def test_inflation_is_consistent_where_exact_neighbours_are_not():
+    """Counting the neighbours' reported uncertainty on the line of sight keeps the refined
+    covariance honest (ANEES near 3) where taking their positions as exact does not."""
     stats = {}
-    for mode in ("exact", "inflate", "variables"):
+    for mode in ("exact", "inflate"):
         sq, nees = [], []
         for truth, prior, nbs in _consistent_problems(400, 11):
             r = fr.refine_uav(prior, nbs, fr.RefineConfig(neighbour_uncertainty=mode))
@@ -326,64 +334,17 @@ def test_neighbours_as_variables_agree_with_inflation_and_are_consistent():
             nees.append(e @ np.linalg.solve(r.covariance, e))
         stats[mode] = (math.sqrt(np.mean(sq)), np.mean(nees))
     # 400 x 3 dof: the 99 % band of a consistent ANEES is about [2.73, 3.29]
-    assert 2.7 < stats["inflate"][1] < 3.35 and 2.7 < stats["variables"][1] < 3.35
+    assert 2.7 < stats["inflate"][1] < 3.35
     assert stats["exact"][1] > 6.0                     # exact neighbours: overconfident
-    assert abs(stats["inflate"][0] - stats["variables"][0]) < 0.05
-    assert stats["variables"][0] < stats["exact"][0]
-    # with small neighbour covariances the two agree closely (the linearisation is good)
-    for _, prior, nbs in _consistent_problems(50, 12, cov_scale=1e-3):
-        a = fr.refine_uav(prior, nbs, fr.RefineConfig(neighbour_uncertainty="inflate"))
-        b = fr.refine_uav(prior, nbs, fr.RefineConfig(neighbour_uncertainty="variables"))
-        # (inflation takes the line of sight from the prior mean, the joint graph at the
-        # solution: millimetres apart here)
-        np.testing.assert_allclose(a.position, b.position, atol=1e-2)
-        np.testing.assert_allclose(a.covariance, b.covariance, rtol=5e-2, atol=1e-3)
+    assert stats["inflate"][0] < stats["exact"][0]
 
 
-def test_neighbours_as_variables_need_gtsam_and_the_marginal_rule():
-    from fg_refine.batch import refine_batch
-
-    with pytest.raises(fr.FgRefineError, match="covariance_rule='marginal' and damping=0"):
-        fr.RefineConfig(neighbour_uncertainty="variables", damping=1e-3)
-    _, prior, nbs = _consistent_problems(1, 3)[0]
-    with pytest.raises(fr.FgRefineError, match="solved by GTSAM only"):
-        refine_batch([prior], [nbs], fr.RefineConfig(neighbour_uncertainty="variables"))
-
-
-def test_gnc_drops_the_outlier_and_then_equals_the_plain_solve_without_it():
-    truth = np.array([7.0, 5.0, 3.0])
-    corners = np.array([[0.0, 0, 0], [20, 0, 0], [0, 20, 0], [0, 0, 20], [20, 20, 20]])
-    rng = np.random.default_rng(0)
-    nbs = [fr.Neighbour(k, p, float(np.linalg.norm(p - truth)) + rng.normal(0, 0.3), 0.3)
-           for k, p in enumerate(corners)]
-    clean_prior = fr.Prior(truth + rng.normal(0, 2, 3), 4.0 * np.eye(3))
-    gnc = fr.RefineConfig(kernel="gnc")
-    # all inliers: the same answer as plain least squares
-    a, b = fr.refine_uav(clean_prior, nbs, gnc), fr.refine_uav(clean_prior, nbs)
-    assert a.used == b.used == (0, 1, 2, 3, 4)
-    np.testing.assert_allclose(a.position, b.position, atol=1e-5)
-    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-4)
-    # neighbour 2's range reads 8 m long (27 sigmas): GNC drops it, Huber only dampens it
-    bad = list(nbs)
-    bad[2] = fr.Neighbour(2, corners[2], float(np.linalg.norm(corners[2] - truth)) + 8.0, 0.3)
-    got = fr.refine_uav(clean_prior, bad, gnc)
-    assert got.used == (0, 1, 3, 4)
-    without = fr.refine_uav(clean_prior, [nb for nb in bad if nb.id != 2])
-    np.testing.assert_allclose(got.position, without.position, atol=1e-5)
-    np.testing.assert_allclose(got.covariance, without.covariance, rtol=1e-4)
-    huber = fr.refine_uav(clean_prior, bad, fr.RefineConfig(kernel="huber"))
-    assert np.linalg.norm(huber.position - truth) > 2 * np.linalg.norm(got.position - truth)
-
-
-def test_gnc_needs_gtsam_and_the_marginal_rule():
-    from fg_refine.batch import refine_batch
-
-    with pytest.raises(fr.FgRefineError, match="kernel='gnc' need"):
-        fr.RefineConfig(kernel="gnc", covariance_rule="damped")
-    prior = fr.Prior([0.0, 0.0, 0.0], np.eye(3))
-    with pytest.raises(fr.FgRefineError, match="kernel='gnc' is solved by GTSAM only"):
-        refine_batch([prior], [[fr.Neighbour(1, [5.0, 0, 0], 5.0, 0.5)]],
-                     fr.RefineConfig(kernel="gnc"))
+def test_removed_options_are_refused_with_the_choices():
+    with pytest.raises(fr.FgRefineError, match="neighbour_uncertainty must be one of exact, "
+                                               "inflate"):
+        fr.RefineConfig(neighbour_uncertainty="variables")
+    with pytest.raises(fr.FgRefineError, match="kernel must be one of"):
+        fr.RefineConfig(kernel="gnc")
 
 
 def test_intersection_weight_by_hand_and_by_grid():
@@ -456,8 +417,7 @@ def test_covariance_intersection_backends_agree_and_it_is_refused_where_undefine
         plain = fr.refine_uav(prior, nbs, cfg.replace(fusion="independent"))
         # never more confident than the independent fusion
         assert np.trace(a.covariance) >= np.trace(plain.covariance) - 1e-9
-    for bad in (dict(covariance_rule="damped"), dict(damping=1e-3), dict(kernel="gnc"),
-                dict(neighbour_uncertainty="variables")):
+    for bad in (dict(covariance_rule="damped"), dict(damping=1e-3)):
         with pytest.raises(fr.FgRefineError, match="covariance_intersection"):
             fr.RefineConfig(fusion="covariance_intersection", **bad)
     with pytest.raises(fr.FgRefineError, match="fusion"):

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import tomllib
 
 import pytest
 
@@ -75,25 +77,41 @@ def test_missing_file_is_a_scenario_error(tmp_path):
 
 def test_refine_overrides_reach_the_node_config():
     s = sim.Scenario.paper().with_(refine={"preset": "default", "kernel": "cauchy",
-                                           "neighbour_uncertainty": "inflate",
-                                           "unreported_variance_m2": 100.0,
-                                           "loss_prior": "motion", "residual_scale": "full"})
+                                           "unreported_variance_m2": 50.0,
+                                           "trust_residual_scale": "range",
+                                           "motion_model": "random_walk",
+                                           "loss_speed_mps": 2.5})
     cfg = sim.node_config(s)
-    assert cfg.refine.kernel == "cauchy" and cfg.refine.neighbour_uncertainty == "inflate"
-    assert cfg.refine.unreported_variance_m2 == 100.0
-    assert cfg.loss_prior == "motion" and cfg.loss_speed_mps == fr.NodeConfig().loss_speed_mps
-    assert cfg.trust.residual_scale == "full"
+    assert cfg.refine.kernel == "cauchy" and cfg.refine.unreported_variance_m2 == 50.0
+    assert cfg.trust.residual_scale == "range"
+    # a new motion model starts from its class defaults; the epoch length is the world's
+    assert cfg.motion == fr.RandomWalk(loss_speed_mps=2.5, default_dt_s=1.0)
     more = sim.node_config(sim.Scenario.paper().with_(refine={
         "trust_flag_rule": "nis", "trust_nis_eta": 0.7, "trust_nis_limit": 4.0,
-        "loss_prior": "motion", "loss_speed_mps": 2.5, "select_unflagged": "true"}))
+        "gamma_loss": 30, "select_unflagged": True}, world={"dt_s": 0.5}))
     assert (more.trust.flag_rule, more.trust.nis_eta, more.trust.nis_limit) == ("nis", 0.7, 4.0)
-    assert (more.loss_speed_mps, more.select_unflagged) == (2.5, True)
+    assert (more.motion, more.select_unflagged) == (fr.Static(gamma_loss=30.0), True)
     assert more.refine == fr.RefineConfig.paper()  # the paper preset otherwise
     assert sim.node_config(sim.Scenario.paper().with_(refine={"preset": "default"})).refine \
         == fr.NodeConfig().refine
-    with pytest.raises(sim.ScenarioError, match=r"refine\.select_unflagged must be one of"):
+    # every key is generated from a config field: none is written by hand
+    fields = {f.name for f in dataclasses.fields(fr.RefineConfig)}
+    assert fields <= set(sim.scenario.REFINE_KEYS)
+    assert {f"trust_{f.name}" for f in dataclasses.fields(fr.TrustConfig)} - {
+        "trust_enabled"} <= set(sim.scenario.REFINE_KEYS)
+    with pytest.raises(sim.ScenarioError, match=r"refine\.select_unflagged must be of type"):
         sim.Refine(select_unflagged="yes")
-    plain = sim.node_config(sim.Scenario.paper())
-    assert plain == sim.node_config(sim.Scenario.paper().with_(refine={"kernel": ""}))
-    with pytest.raises(sim.ScenarioError, match=r"refine\.kernel must be one of"):
+    with pytest.raises(sim.ScenarioError, match=r"kernel must be one of"):
         sim.Refine(kernel="l1")
+    with pytest.raises(sim.ScenarioError, match=r"process_speed_mps .*not a parameter of "
+                                                r"motion_model 'constant_velocity'"):
+        sim.Refine(preset="default", process_speed_mps=2.0)
+    with pytest.raises(sim.ScenarioError, match=r"loss_speed_mps must be > 0.0, got 0.0"):
+        sim.Refine(preset="default", motion_model="random_walk", loss_speed_mps=0.0)
+    with pytest.raises(sim.ScenarioError, match=r"TrustConfig.nis_limit = 3.0 does nothing"):
+        sim.Refine(trust_nis_limit=3.0)  # the paper preset flags by score
+    with pytest.raises(sim.ScenarioError, match=r"refine.trust_flag_rule does nothing with "
+                                                r"trust = false"):
+        sim.Refine(trust=False, trust_flag_rule="nis")
+    # a scenario written out and read back is the same scenario, [refine] overrides included
+    assert sim.Scenario.from_dict(tomllib.loads(s.dumps())) == s

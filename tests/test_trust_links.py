@@ -70,7 +70,7 @@ def test_no_trust_arm_weights_are_link_quality():
 
 @given(eps=st.floats(0, 50), lam=st.floats(0.1, 10))
 def test_score_is_gaussian_of_normalised_residual(eps, lam):
-    tracker = fr.TrustTracker(fr.TrustConfig(lam=lam, eta=0.0))
+    tracker = fr.TrustTracker(fr.TrustConfig(lam=lam, eta=0.0, weight_rule="quality_score"))
     out = tracker.update([0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 10.0 + 0.5 * eps)])
     assert out.scores[1] == pytest.approx(math.exp(-(eps**2) / (2 * lam**2)), rel=1e-9, abs=1e-300)
     assert out.smoothed[1] == out.scores[1]  # eta = 0: no memory
@@ -179,13 +179,13 @@ def test_mean_test_by_hand_catches_a_steady_range_bias():
     assert flags == [False, False, False, True, True]
     assert out.mean[1] == pytest.approx((1 - 0.5**5) * e, rel=1e-12) and out.nis[1] < 1.0
     # the same range without the test: never flagged
-    calm = fr.TrustTracker(cfg.replace(mean_limit=math.inf))
+    calm = fr.TrustTracker(cfg.replace(mean_limit=math.inf, mean_floor_m=2.0))
     for _ in range(10):
         out = calm.update([0.0, 0.0, 0.0], [link], reference_covariance=ref_cov)
     assert not out.flagged and out.mean == {}
     # the default has the test on, with its 2 m floor; the published rule has neither
     assert (fr.TrustConfig().mean_limit, fr.TrustConfig().mean_floor_m) == (0.8, 2.0)
-    assert fr.TrustConfig.paper().mean_limit == math.inf
+    assert fr.TrustConfig.paper().flag_rule == "score"  # no nbar, no mean test
     # an unbiased neighbour's mean stays at 0 once b is counted: the expected distance between
     # two noisy points 10 m apart, by simulation, exceeds 10 by b (second path to b)
     rng = np.random.default_rng(2)

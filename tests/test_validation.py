@@ -125,7 +125,7 @@ def test_bad_calls(call, match):
         (fr.TrustConfig, dict(s_min=-0.1), r"TrustConfig\.s_min must be >= 0.0"),
         (fr.TrustConfig, dict(initial=2.0), r"TrustConfig\.initial must be <= 1.0"),
         (fr.NodeConfig, dict(gamma_boot=0.5), r"NodeConfig\.gamma_boot must be >= 1.0, got 0.5"),
-        (fr.NodeConfig, dict(gamma_loss=np.inf), r"NodeConfig\.gamma_loss must be finite"),
+        (fr.Static, dict(gamma_loss=np.inf), r"Static\.gamma_loss must be finite"),
         (fr.NodeConfig, dict(sigma_max_m2=0.0), r"NodeConfig\.sigma_max_m2 must be > 0.0"),
         (fr.NodeConfig, dict(max_age_s=0.0), r"NodeConfig\.max_age_s must be > 0.0"),
         (fr.NodeConfig, dict(max_neighbours=0), r"NodeConfig\.max_neighbours must be >= 1"),
