@@ -83,27 +83,33 @@ _positive_int = _int_at_least(1, "a positive integer")
 _seed = _int_at_least(0, "a non-negative integer")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="fg-refine", description="Cooperative 3D position refinement for UAV "
-                     "swarms: simulate, run the paper's experiments, write tables and figures.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
+def _common() -> argparse.ArgumentParser:
+    """The options of every simulating command."""
     common = _Parser(add_help=False)
     common.add_argument("--preset", choices=sim.PRESETS,
                         help="refinement preset (default: the config's, else paper)")
     common.add_argument("--config", type=Path, metavar="FILE",
                         help="scenario TOML; keys left out take the published values")
-    common.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
-                        help="output directory, created if missing (default: results)")
-    common.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
-                        help="figure format (default: png)")
-    common.add_argument("--quiet", action="store_true", help="no progress bar")
+    _output_options(common, "no progress bar")
+    common.add_argument("--backend", choices=sim.BACKENDS, default="batch",
+                        help="solver engine: batch (vectorised numpy, default) or gtsam (one "
+                        "GTSAM graph per UAV)")
+    return common
 
+
+def _output_options(p: argparse.ArgumentParser, quiet: str) -> None:
+    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                   help="output directory, created if missing (default: results)")
+    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+                   help="figure format (default: png)")
+    p.add_argument("--quiet", action="store_true", help=quiet)
+
+
+def _many() -> argparse.ArgumentParser:
+    """The options of the experiments (many runs)."""
     many = _Parser(add_help=False)
     many.add_argument("--runs", type=_positive_int, default=100, help="runs (default 100)")
     many.add_argument("--seed", type=_seed, default=0, help="master seed (default 0)")
-    many.add_argument("--backend", choices=sim.BACKENDS, default="batch",
-                      help="estimator: batch (vectorised, default) or gtsam (one graph per UAV)")
     many.add_argument("--executor", choices=EXECUTORS, default="serial",
                       help="serial (default), process (local pool) or dask")
     many.add_argument("--jobs", type=_positive_int, default=None,
@@ -114,13 +120,15 @@ def build_parser() -> argparse.ArgumentParser:
                       help=f"runs per chunk of work (default {DEFAULT_CHUNK_RUNS})")
     many.add_argument("--resume", action="store_true",
                       help="reuse the finished chunks in --out/.chunks instead of starting afresh")
+    return many
 
+
+def _add_experiments(sub, common, many) -> None:
     p = sub.add_parser("run", parents=[common], help="one run: epochs.csv and the snapshot figure")
     p.add_argument("--seed", type=_seed, default=PAPER_SNAPSHOT_SEED,
                    help=f"seed (default {PAPER_SNAPSHOT_SEED}, the paper's Fig. 2 run)")
     p.add_argument("--epoch", type=int, default=None, help="snapshot epoch (default: the last)")
     p.set_defaults(handler=cmd_run)
-
     p = sub.add_parser("ensemble", parents=[common, many], help="experiment 1 (paper Fig. 3)")
     p.set_defaults(handler=cmd_ensemble)
     p = sub.add_parser("cold-start", parents=[common, many], help="experiment 2: cold-start cohort")
@@ -134,7 +142,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", parents=[common, many],
                        help="all three experiments, every figure and paper_comparison.csv")
     p.set_defaults(handler=cmd_reproduce)
-
     p = sub.add_parser("compare", parents=[common, many],
                        help="paired comparison of presets and scenario variants: compare.csv")
     p.add_argument("--presets", default="paper,default",
@@ -145,37 +152,48 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adversary model of the sweep rows (default spoofing)")
     p.set_defaults(handler=cmd_compare)
 
+
+def _add_replay(sub) -> None:
     p = sub.add_parser("replay", help="replay real UWB recordings: murp (3 quadrotors) or plaza "
                        "(robot and beacons)")
-    p.add_argument("dataset", choices=("murp", "plaza"), help="which recording format")
-    p.add_argument("--data", type=Path, required=True, metavar="PATH",
-                   help="murp: the folder holding one folder per trial; plaza: Plaza1_.mat, or "
-                   "the folder holding it and Plaza1_DR.txt / Plaza1_TD.txt")
-    p.add_argument("--trials", default=None,
-                   help="murp: comma-separated trial folders (default: all in --data)")
-    p.add_argument("--presets", default=None,
-                   help="murp: presets (default paper,default); plaza: methods (default "
-                   "paper,default,default+huber,default+bias)")
-    p.add_argument("--runs", type=_positive_int, default=10,
-                   help="murp: seeds of synthetic fixes per trial (default 10)")
-    p.add_argument("--seed", type=_seed, default=1, help="master seed (default 1)")
-    p.add_argument("--fix-sigma", type=float, default=1.0, metavar="M",
-                   help="murp: synthetic fix noise per axis, metres (default 1.0)")
-    p.add_argument("--spoofer", action="store_true",
-                   help="murp: also replay with one vehicle spoofing (drawn per seed)")
-    p.add_argument("--column", default="r", metavar="NAME",
-                   help="murp: the range column, r (the aggregate centre-to-centre range, "
-                   "default) or a single antenna pair such as 1_1")
-    p.add_argument("--no-calibration", action="store_true",
-                   help="murp: use ranges as measured (default: bias and sigma per pair from "
-                   "the other trials)")
-    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
-                   help="output directory (default: results)")
-    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
-                   help="figure format (default: png)")
-    p.add_argument("--quiet", action="store_true", help="no summary printout")
-    p.set_defaults(handler=cmd_replay)
+    datasets = p.add_subparsers(dest="dataset", required=True, parser_class=_Parser)
+    m = datasets.add_parser("murp", help="MURP: three quadrotors ranging to each other")
+    m.add_argument("--data", type=Path, required=True, metavar="DIR",
+                   help="the folder holding one folder per trial")
+    m.add_argument("--trials", default=None,
+                   help="comma-separated trial folders (default: all in --data)")
+    m.add_argument("--presets", default="paper,default",
+                   help="comma-separated presets (default paper,default)")
+    m.add_argument("--runs", type=_positive_int, default=10,
+                   help="seeds of synthetic fixes per trial (default 10)")
+    m.add_argument("--seed", type=_seed, default=1, help="master seed (default 1)")
+    m.add_argument("--fix-sigma", type=float, default=1.0, metavar="M",
+                   help="synthetic fix noise per axis, metres (default 1.0)")
+    m.add_argument("--spoofer", action="store_true",
+                   help="also replay with one vehicle spoofing (drawn per seed)")
+    m.add_argument("--column", default="r", metavar="NAME",
+                   help="the range column, r (the aggregate centre-to-centre range, default) or "
+                   "a single antenna pair such as 1_1")
+    m.add_argument("--no-calibration", action="store_true",
+                   help="use ranges as measured (default: bias and sigma per pair from the "
+                   "other trials)")
+    _output_options(m, "no summary printout")
+    m.set_defaults(handler=cmd_replay_murp)
+    z = datasets.add_parser("plaza", help="Plaza: a robot ranging to four beacons")
+    z.add_argument("--data", type=Path, required=True, metavar="PATH",
+                   help="a Plaza .mat file, or the folder holding it and its _DR.txt / _TD.txt")
+    z.add_argument("--methods", default=None,
+                   help="comma-separated methods (default: all of sim.realdata.PLAZA_METHODS)")
+    _output_options(z, "no summary printout")
+    z.set_defaults(handler=cmd_replay_plaza)
 
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="fg-refine", description="Cooperative 3D position refinement for UAV "
+                     "swarms: simulate, run the paper's experiments, write tables and figures.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _add_experiments(sub, _common(), _many())
+    _add_replay(sub)
     p = sub.add_parser("spread", help="set several reproduce outputs beside the published numbers")
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR",
                    help="output directories of `fg-refine reproduce` (different --seed)")
@@ -218,7 +236,10 @@ def _say(args, text: str) -> None:
 
 def cmd_run(args, out: Path) -> list[Path]:
     scenario = _scenario(args)
-    rows = sim.run(scenario, args.seed)
+    if args.epoch is not None and not 0 <= args.epoch < scenario.world.epochs:
+        raise UsageError(f"fg-refine run: --epoch must be in [0, {scenario.world.epochs}) for "
+                         f"this scenario's {scenario.world.epochs} epochs, got {args.epoch}")
+    rows = sim.run(scenario, args.seed, backend=args.backend)
     written = [write_csv(rows, out / "epochs.csv")]
     fig = fg.snapshot_figure(rows, args.epoch)
     written.append(save_figure(fig, out / f"snapshot.{args.format}", args.format))
@@ -275,7 +296,7 @@ def cmd_malicious(args, out: Path) -> list[Path]:
 
 def cmd_reproduce(args, out: Path) -> list[Path]:
     scenario = _scenario(args, preset_default="paper")
-    rows = sim.run(scenario, PAPER_SNAPSHOT_SEED)
+    rows = sim.run(scenario, PAPER_SNAPSHOT_SEED, backend=args.backend)
     written = [write_csv(rows, out / "epochs.csv"),
                save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
                            args.format)]
@@ -292,80 +313,49 @@ def cmd_reproduce(args, out: Path) -> list[Path]:
     return written
 
 
+def _names(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
 def cmd_compare(args, out: Path) -> list[Path]:
-    from .compare import COMPARE_METRICS, compare
+    from .compare import compare_presets
 
     base = sim.Scenario.load(args.config) if args.config else sim.Scenario.paper()
-    variants = {}
-    for preset in [p.strip() for p in args.presets.split(",") if p.strip()]:
-        if preset not in sim.PRESETS:
-            raise UsageError(f"fg-refine compare: unknown preset {preset!r}; presets are "
-                             f"{', '.join(sim.PRESETS)}")
-        variants[preset] = base.with_(refine={"preset": preset})
-    for path in args.variants:
-        variants[path.stem] = sim.Scenario.load(path)
-    if not variants:
-        raise UsageError("fg-refine compare: give at least one preset or variant")
     with _runner(args) as runner:
-        table = compare(variants, args.runs, args.seed, args.attack, _options(args, out, runner),
-                        _progress(args, "compare"))
-    table.insert(1, "meaning", [COMPARE_METRICS[k] for k in table["metric"]])
+        table = compare_presets(base, _names(args.presets), args.variants, args.runs, args.seed,
+                                args.attack, _options(args, out, runner),
+                                _progress(args, "compare"))
     if not args.quiet:
         print(table.drop(columns="meaning").to_string(index=False,
                                                       float_format=lambda v: f"{v:.3f}"))
     return [write_csv(table, out / "compare.csv")]
 
 
-def cmd_replay(args, out: Path) -> list[Path]:
-    from sim import realdata as rd
+def _write_replay(args, out: Path, result) -> list[Path]:
+    """The replay's tables, then its figures."""
+    written = [write_csv(result.rows, out / f"replay_{result.dataset}.csv"),
+               write_csv(result.summary, out / "replay_summary.csv")]
+    for name, make in result.figures.items():
+        written.append(save_figure(make(), out / f"{name}.{args.format}", args.format))
+    if not args.quiet:
+        print(result.summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return written
 
+
+def cmd_replay_murp(args, out: Path) -> list[Path]:
     from . import replay as rp
 
-    names = [x.strip() for x in args.presets.split(",") if x.strip()] if args.presets else None
-    written: list[Path] = []
-    if args.dataset == "murp":
-        presets = names or ["paper", "default"]
-        bad = [x for x in presets if x not in sim.PRESETS]
-        if bad:
-            raise UsageError(f"fg-refine replay murp: unknown preset {bad[0]!r}; presets are "
-                             f"{', '.join(sim.PRESETS)}")
-        if not args.fix_sigma > 0:
-            raise UsageError("fg-refine replay: --fix-sigma must be positive")
-        trials = rd.load_murp(args.data, args.trials.split(",") if args.trials else None,
-                              column=args.column)
-        rows = rp.replay_murp(trials, presets, args.runs, args.seed, args.fix_sigma,
-                              calibrate=not args.no_calibration)
-        if args.spoofer:
-            rows = pd.concat([rows, rp.replay_murp(trials, presets, args.runs, args.seed,
-                                                   args.fix_sigma, spoofer=True,
-                                                   calibrate=not args.no_calibration)],
-                             ignore_index=True)
-        summary = rp.murp_summary(rows)
-        written.append(write_csv(rows, out / "replay_murp.csv"))
-        for trial in trials:
-            written.append(save_figure(rp.murp_error_figure(rows[rows.attack == "none"], trial),
-                                       out / f"replay_murp_{trial}_error.{args.format}",
-                                       args.format))
-            written.append(save_figure(rp.murp_trajectory_figure(rows[rows.attack == "none"],
-                                                                 trial),
-                                       out / f"replay_murp_{trial}_xy.{args.format}",
-                                       args.format))
-    else:
-        methods = names or list(rd.PLAZA_METHODS)
-        bad = [x for x in methods if x not in rd.PLAZA_METHODS]
-        if bad:
-            raise UsageError(f"fg-refine replay plaza: unknown method {bad[0]!r}; methods are "
-                             f"{', '.join(rd.PLAZA_METHODS)}")
-        data = rd.load_plaza(args.data)
-        rows = rp.replay_plaza_all(data, methods)
-        summary = rp.plaza_summary(rows)
-        written.append(write_csv(rows, out / "replay_plaza.csv"))
-        written.append(save_figure(rp.plaza_figure(rows, data.beacons),
-                                   out / f"replay_plaza.{args.format}", args.format))
-    written.append(write_csv(summary, out / "replay_summary.csv"))
-    if not args.quiet:
-        print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
-    return written
+    result = rp.murp_replay(args.data, args.trials.split(",") if args.trials else None,
+                            _names(args.presets), args.runs, args.seed, args.fix_sigma,
+                            args.spoofer, args.column, calibrate=not args.no_calibration)
+    return _write_replay(args, out, result)
+
+
+def cmd_replay_plaza(args, out: Path) -> list[Path]:
+    from . import replay as rp
+
+    result = rp.plaza_replay(args.data, _names(args.methods) if args.methods else None)
+    return _write_replay(args, out, result)
 
 
 def cmd_spread(args, out: Path) -> list[Path]:

@@ -3,7 +3,8 @@ experiments plus consistency (ANEES), detection and efficiency (RMSE / CRLB)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -21,7 +22,7 @@ from .experiments import (
     run_seeds,
 )
 
-__all__ = ["compare", "COMPARE_METRICS"]
+__all__ = ["compare", "compare_presets", "COMPARE_METRICS"]
 
 #: The rows of the comparison table, in order, with what each is.
 COMPARE_METRICS = {
@@ -118,4 +119,25 @@ def compare(variants: Mapping[str, sim.Scenario], runs: int = 100, seed: int = 0
         values = _variant_measures(*results[3 * k:3 * k + 3])
         table[name] = [float(values[key]) if np.isfinite(values[key]) else np.nan
                        for key in COMPARE_METRICS]
+    return table
+
+
+def compare_presets(base: sim.Scenario, presets: Sequence[str] = ("paper", "default"),
+                    variant_files: Sequence[str | Path] = (), runs: int = 100, seed: int = 0,
+                    attack: str = "spoofing", options: RunOptions | None = None,
+                    progress: Progress = None) -> pd.DataFrame:
+    """:func:`compare` of the named presets on ``base`` and of scenario files (each named by
+    its stem), with a ``meaning`` column after ``metric`` (what ``fg-refine compare`` writes)."""
+    variants = {}
+    for preset in presets:
+        if preset not in sim.PRESETS:
+            raise sim.ScenarioError(f"unknown preset {preset!r}; presets are "
+                                    f"{', '.join(sim.PRESETS)}")
+        variants[preset] = base.with_(refine={"preset": preset})
+    for path in variant_files:
+        variants[Path(path).stem] = sim.Scenario.load(path)
+    if not variants:
+        raise sim.ScenarioError("give at least one preset or variant")
+    table = compare(variants, runs, seed, attack, options, progress)
+    table.insert(1, "meaning", [COMPARE_METRICS[k] for k in table["metric"]])
     return table

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
+
+from fg_refine import FgRefineError
 
 __all__ = [
     "plot_snapshot",
@@ -29,6 +32,9 @@ def plot_snapshot(axes, rows: pd.DataFrame, epoch: int | None = None) -> int:
     if epoch is None:
         epoch = int(rows["epoch"].max())
     at = rows[rows["epoch"] == epoch]
+    if at.empty:
+        raise FgRefineError(f"epoch {epoch} is not in these rows (epochs "
+                            f"{int(rows['epoch'].min())}-{int(rows['epoch'].max())})")
     bad = ~at["honest"].to_numpy()
     for ax, (a, b) in zip(axes, [("x", "y"), ("x", "z"), ("y", "z")], strict=True):
         ax.scatter(at[f"truth_{a}"], at[f"truth_{b}"], marker="o", facecolors="none",
@@ -40,9 +46,10 @@ def plot_snapshot(axes, rows: pd.DataFrame, epoch: int | None = None) -> int:
         if bad.any():
             ax.scatter(at[f"truth_{a}"][bad], at[f"truth_{b}"][bad], marker="s",
                        facecolors="none", edgecolors="red", s=120, label="malicious")
-        for _, r in at[~bad].iterrows():
-            ax.plot([r[f"truth_{a}"], r[f"refined_{a}"]], [r[f"truth_{b}"], r[f"refined_{b}"]],
-                    color=REFINED, lw=0.6, alpha=0.6)
+        good = at[~bad]
+        segments = np.stack([good[[f"truth_{a}", f"truth_{b}"]].to_numpy(),
+                             good[[f"refined_{a}", f"refined_{b}"]].to_numpy()], axis=1)
+        ax.add_collection(LineCollection(segments, colors=REFINED, linewidths=0.6, alpha=0.6))
         ax.set_xlabel(f"{a} (m)")
         ax.set_ylabel(f"{b} (m)")
         ax.set_aspect("equal", adjustable="datalim")

@@ -14,7 +14,8 @@ flagged them; beacons on Plaza), honest_flag_rate_max (the worst receiving vehic
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -27,7 +28,8 @@ from sim import realdata as rd
 from .experiments import run_seeds
 
 __all__ = ["murp_scenario", "replay_murp", "murp_summary", "plaza_summary", "replay_plaza_all",
-           "murp_error_figure", "murp_trajectory_figure", "plaza_figure", "SUMMARY_COLUMNS"]
+           "murp_error_figure", "murp_trajectory_figure", "plaza_figure", "SUMMARY_COLUMNS",
+           "ReplayResult", "murp_replay", "plaza_replay"]
 
 SUMMARY_COLUMNS = ["trial", "preset", "attack", "runs", "local_mean", "refined_mean",
                    "refined_p95", "honest_flag_rate", "honest_flag_rate_max"]
@@ -220,3 +222,53 @@ def plaza_figure(rows: pd.DataFrame, beacons: dict[int, tuple[float, float]]) ->
     ax_xy.legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+@dataclasses.dataclass
+class ReplayResult:
+    """A replay: its tidy ``rows``, the ``summary`` (SUMMARY_COLUMNS) and its ``figures`` (file
+    stem -> a function that draws it), for ``dataset`` ``murp`` or ``plaza``."""
+
+    dataset: str
+    rows: pd.DataFrame
+    summary: pd.DataFrame
+    figures: dict[str, Callable[[], Figure]]
+
+
+def murp_replay(data: str | Path, trials: Sequence[str] | None = None,
+                presets: Sequence[str] = ("paper", "default"), runs: int = 10, seed: int = 1,
+                fix_sigma_m: float = 1.0, spoofer: bool = False, column: str = "r",
+                calibrate: bool = True) -> ReplayResult:
+    """Load the MURP trials under ``data`` (all, or ``trials``) and replay them with every
+    preset (and, with ``spoofer``, again with one vehicle spoofing): ``fg-refine replay murp``."""
+    bad = [x for x in presets if x not in sim.PRESETS]
+    if bad or not presets:
+        raise sim.ScenarioError(f"unknown preset {bad[0] if bad else ''!r}; presets are "
+                                f"{', '.join(sim.PRESETS)}")
+    if not fix_sigma_m > 0:
+        raise sim.ScenarioError(f"fix_sigma_m must be positive, got {fix_sigma_m!r}")
+    loaded = rd.load_murp(data, list(trials) if trials else None, column=column)
+    rows = replay_murp(loaded, presets, runs, seed, fix_sigma_m, calibrate=calibrate)
+    if spoofer:
+        rows = pd.concat([rows, replay_murp(loaded, presets, runs, seed, fix_sigma_m,
+                                            spoofer=True, calibrate=calibrate)],
+                         ignore_index=True)
+    clean = rows[rows.attack == "none"]
+    figures: dict[str, Callable[[], Figure]] = {}
+    for trial in loaded:
+        figures[f"replay_murp_{trial}_error"] = lambda t=trial: murp_error_figure(clean, t)
+        figures[f"replay_murp_{trial}_xy"] = lambda t=trial: murp_trajectory_figure(clean, t)
+    return ReplayResult("murp", rows, murp_summary(rows), figures)
+
+
+def plaza_replay(data: str | Path, methods: Sequence[str] | None = None) -> ReplayResult:
+    """Load a Plaza recording and replay it with every method: ``fg-refine replay plaza``."""
+    methods = list(methods) if methods else list(rd.PLAZA_METHODS)
+    bad = [x for x in methods if x not in rd.PLAZA_METHODS]
+    if bad:
+        raise sim.ScenarioError(f"unknown method {bad[0]!r}; methods are "
+                                f"{', '.join(rd.PLAZA_METHODS)}")
+    loaded = rd.load_plaza(data)
+    rows = replay_plaza_all(loaded, methods)
+    return ReplayResult("plaza", rows, plaza_summary(rows),
+                        {"replay_plaza": lambda: plaza_figure(rows, loaded.beacons)})

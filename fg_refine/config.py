@@ -76,6 +76,12 @@ class _Validated:
             )
         return replace(self, **changes)  # type: ignore[type-var]
 
+    def _positive(self) -> None:
+        """Every field a finite real > 0 (the motion models' speeds, accelerations, times)."""
+        for f in fields(self):  # type: ignore[arg-type]
+            v.real(f"{type(self).__name__}.{f.name}", getattr(self, f.name), low=0.0,
+                   low_open=True)
+
     def _refuse_inert(self, inert: dict[str, str], neutral: dict | None = None) -> None:
         """Raise for a field of ``inert`` (name -> why it does nothing here) whose value is not
         its neutral one: ``neutral[name]`` where the field has a value that means "off", else
@@ -284,8 +290,15 @@ class Static(_Validated):
         v.real("Static.gamma_loss", self.gamma_loss, low=1.0)
 
 
+class _Moving(_Validated):
+    """A motion model whose parameters are all finite reals > 0."""
+
+    def __post_init__(self) -> None:
+        self._positive()
+
+
 @dataclass(frozen=True)
-class RandomWalk(_Validated):
+class RandomWalk(_Moving):
     """The position alone, carried by a random walk. A fix is fused with the previous state
     predicted to now (a Kalman update): P = Sigma^ + (process_speed_mps dt)^2 I. A missing fix
     gives the prediction with (loss_speed_mps dt)^2 I instead. A measured velocity replaces the
@@ -297,14 +310,11 @@ class RandomWalk(_Validated):
     loss_speed_mps: float = 6.0
     default_dt_s: float = 1.0
 
-    def __post_init__(self) -> None:
-        v.real("RandomWalk.process_speed_mps", self.process_speed_mps, low=0.0, low_open=True)
-        v.real("RandomWalk.loss_speed_mps", self.loss_speed_mps, low=0.0, low_open=True)
-        v.real("RandomWalk.default_dt_s", self.default_dt_s, low=0.0, low_open=True)
+
 
 
 @dataclass(frozen=True)
-class ConstantVelocity(_Validated):
+class ConstantVelocity(_Moving):
     """Position and velocity filtered (fg_refine.motion): p + v dt with a white acceleration of
     ``accel_sigma_mps2`` (m/s^2 per axis, > 0); the velocity starts at 0 with
     ``speed_sigma_mps`` (m/s per axis, > 0). A fix is a Kalman update of (p, v), a missing fix
@@ -316,11 +326,7 @@ class ConstantVelocity(_Validated):
     accel_sigma_mps2: float = 0.49
     default_dt_s: float = 1.0
 
-    def __post_init__(self) -> None:
-        v.real("ConstantVelocity.speed_sigma_mps", self.speed_sigma_mps, low=0.0, low_open=True)
-        v.real("ConstantVelocity.accel_sigma_mps2", self.accel_sigma_mps2, low=0.0,
-               low_open=True)
-        v.real("ConstantVelocity.default_dt_s", self.default_dt_s, low=0.0, low_open=True)
+
 
 
 MotionModel = Static | RandomWalk | ConstantVelocity

@@ -27,6 +27,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from . import _validation as v
 from . import motion
@@ -63,14 +64,14 @@ class Candidates:
     (None: nobody reported one); tie (B, C): the order among equal qualities (None: by id).
     """
 
-    ids: np.ndarray
-    position: np.ndarray
-    range: np.ndarray
-    sigma: np.ndarray
-    quality: np.ndarray
-    stamp: np.ndarray
-    covariance: np.ndarray | None = None
-    tie: np.ndarray | None = None
+    ids: NDArray[np.int64]
+    position: NDArray[np.float64]
+    range: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    quality: NDArray[np.float64]
+    stamp: NDArray[np.float64]
+    covariance: NDArray[np.float64] | None = None
+    tie: NDArray[np.int64] | None = None
 
 
 @dataclass

@@ -70,10 +70,10 @@ class World:
     dt_s: float = 1.0
 
     def __post_init__(self) -> None:
-        _num("world.n_uavs", self.n_uavs, low=1, integer=True)
-        _num("world.box_m", self.box_m, low=0.0, low_open=True)
-        _num("world.epochs", self.epochs, low=1, integer=True)
-        _num("world.dt_s", self.dt_s, low=0.0, low_open=True)
+        for name in ("n_uavs", "epochs"):
+            _num(f"world.{name}", getattr(self, name), low=1, integer=True)
+        for name in ("box_m", "dt_s"):
+            _num(f"world.{name}", getattr(self, name), low=0.0, low_open=True)
 
 
 @dataclass(frozen=True)
@@ -322,8 +322,8 @@ def _motion(base, params: dict[str, Any], dt_s: float):
 
 
 _REFINE_DOC = """The estimator every UAV runs: ``preset`` (``paper`` or ``default``) and whether
-    trust (Algorithm 3) is on; ``trust = false`` is the "no trust" arm (omega = q, or 1 with the gate
-    weight rule). Every other key overrides the preset's value of one fg_refine option; the
+    trust (Algorithm 3) is on; ``trust = false`` is the "no trust" arm (omega = q, or 1 with the
+    gate weight rule). Every other key overrides the preset's value of one fg_refine option; the
     keys are generated from the config dataclasses (``REFINE_KEYS``): RefineConfig fields by
     name (``kernel``, ``fusion``, ...), TrustConfig fields as ``trust_<field>``
     (``trust_flag_rule``, ``trust_lam``, ...), NodeConfig fields by name (``gamma_boot``,

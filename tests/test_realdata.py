@@ -206,6 +206,17 @@ def test_replay_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["replay", "murp", "--data", str(tmp_path / "d"), "--out",
                  str(tmp_path / "o")]) == 2
     assert "calibrate needs at least two trials" in capsys.readouterr().err
+    # a flag of the other dataset is an error, not silently ignored
+    assert main(["replay", "plaza", "--data", str(tmp_path / "d"), "--presets", "paper",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unrecognized arguments: --presets" in err and len(err.splitlines()) == 1
+    assert main(["replay", "murp", "--data", str(tmp_path / "d"), "--methods", "paper",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "unrecognized arguments: --methods" in capsys.readouterr().err
+    assert main(["replay", "plaza", "--data", str(tmp_path / "d"), "--methods", "fast",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "unknown method 'fast'" in capsys.readouterr().err
 
 
 @needs_murp
