@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from typing import TextIO
 
 __all__ = ["ProgressBar"]
@@ -12,22 +13,24 @@ __all__ = ["ProgressBar"]
 class ProgressBar:
     """Call with (done, total). Nothing is shown until ``delay_s`` has passed, so short work stays
     quiet; on a terminal the bar redraws in place at most ``rate_hz`` times a second, elsewhere
-    (logs, pipes) it writes a line at every 10 % step."""
+    (logs, pipes) it writes a line at every 10 % step. ``clock`` gives seconds (tests pass their
+    own)."""
 
     def __init__(self, label: str, stream: TextIO | None = None, delay_s: float = 1.0,
-                 rate_hz: float = 10.0) -> None:
+                 rate_hz: float = 10.0, clock: Callable[[], float] = time.monotonic) -> None:
         self.label = label
         self.stream = stream if stream is not None else sys.stderr
         self.delay_s = delay_s
         self.interval = 1.0 / rate_hz
-        self.start = time.monotonic()
+        self.clock = clock
+        self.start = clock()
         self.last_draw = 0.0
         self.last_decile = -1
         self.shown = False
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
     def __call__(self, done: int, total: int) -> None:
-        now = time.monotonic()
+        now = self.clock()
         elapsed = now - self.start
         if elapsed < self.delay_s and done < total:
             return

@@ -78,7 +78,10 @@ def test_batch_property_converged_solves_agree(seed, name):
                                    atol=1e-8 * np.abs(ref.covariance).max())
 
 
-def test_batch_degenerate_problems_stay_finite():
+def test_batch_degenerate_problems_match_the_gtsam_engine():
+    """A neighbour on the prior mean, a weak prior with collinear neighbours and no neighbour
+    at all: the numpy engine gives what the GTSAM engine gives, and the empty problem keeps
+    its prior under the marginal rule."""
     prior = fr.Prior([5.0, 5.0, 5.0], np.eye(3))
     coincident = [fr.Neighbour(0, [5.0, 5.0, 5.0], 2.0, 0.5),
                   fr.Neighbour(1, [9.0, 5, 5], 4.5, 0.5)]
@@ -86,11 +89,18 @@ def test_batch_degenerate_problems_stay_finite():
     collinear = [fr.Neighbour(k, [10.0 + 3 * k, 10.0, 10.0], 3.0 * k + 0.1, 0.3)
                  for k in range(1, 5)]
     for config in (fr.RefineConfig(), fr.RefineConfig.paper()):
-        out = refine_batch([prior, weak, prior], [coincident, collinear, []], config)
-        for state in out:
-            assert np.all(np.isfinite(state.position)) and np.all(np.isfinite(state.covariance))
+        problems = [(prior, coincident), (weak, collinear), (prior, [])]
+        out = refine_batch([p for p, _ in problems], [n for _, n in problems], config)
+        for (p, nbs), got in zip(problems, out, strict=True):
+            ref = fr.refine_uav(p, nbs, config)
+            assert (got.iterations, got.converged, got.used) == (ref.iterations, ref.converged,
+                                                                 ref.used)
+            np.testing.assert_allclose(got.position, ref.position, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(got.covariance, ref.covariance, rtol=1e-6,
+                                       atol=1e-9 * np.abs(ref.covariance).max())
         if config.covariance_rule == "marginal":
             np.testing.assert_array_equal(out[2].covariance, prior.covariance)
+            np.testing.assert_array_equal(out[2].position, prior.position)
 
 
 def test_pack_pads_and_marks_weightless():

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import io
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
+
+import analysis as an
+import sim
+from analysis.progress import ProgressBar
 
 
 def fg(*args, cwd=None):
@@ -67,6 +73,10 @@ def test_malicious_contract(tmp_path):
         (0.0, "no_trust"), (0.0, "trust"), (0.3, "no_trust"), (0.3, "trust")]
     assert (t["runs"] == 2).all() and (t["p10"] <= t["mean"]).all()
     assert (tmp_path / "malicious_sweep.png").exists()
+    # the same numbers as the library function a notebook calls (a second path)
+    want = an.malicious_sweep(sim.Scenario.paper(), 2, 1, [0.0, 0.3]).table
+    np.testing.assert_allclose(t[["mean", "p10", "p90"]].to_numpy(),
+                               want[["mean", "p10", "p90"]].to_numpy(), rtol=1e-12)
 
 
 def test_reproduce_writes_everything(tmp_path):
@@ -78,8 +88,13 @@ def test_reproduce_writes_everything(tmp_path):
         assert (tmp_path / name).exists(), name
     comp = pd.read_csv(tmp_path / "paper_comparison.csv")
     assert list(comp.columns) == ["quantity", "published", "reproduced"]
-    assert comp.set_index("quantity").loc["ensemble_epoch0_refined_m", "published"] == 10.55
+    by = comp.set_index("quantity")
+    assert by.loc["ensemble_epoch0_refined_m", "published"] == 10.55
     assert len(comp) == 23
+    # the reproduced figure is the epoch-0 mean of the ensemble table written beside it
+    ens = pd.read_csv(tmp_path / "ensemble_epochs.csv").set_index("epoch")
+    assert by.loc["ensemble_epoch0_refined_m", "reproduced"] == pytest.approx(
+        ens.loc[0, "refined_mean"], rel=1e-12)
 
 
 def test_config_and_preset(tmp_path):
@@ -128,11 +143,52 @@ def test_unwritable_output_directory(tmp_path):
     assert "cannot write to output directory" in res.stderr
 
 
-def test_progress_bar_on_stderr_for_long_work(tmp_path):
-    res = fg("ensemble", "--runs", "30", "--backend", "gtsam", "--chunk-runs", "5",
-             "--out", str(tmp_path))
-    assert res.returncode == 0
-    assert "ensemble: 30/30 runs 100.0%" in res.stderr
+class _Clock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+class _Tty(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_bar_waits_a_second_then_reports_each_tenth():
+    clock, log = _Clock(), io.StringIO()
+    bar = ProgressBar("ensemble", stream=log, clock=clock)
+    clock.now = 100.5
+    bar(3, 30)                      # before the delay: silent
+    assert log.getvalue() == ""
+    clock.now = 102.0
+    bar(6, 30)                      # 2 s in, 20 %: 8 s left at this pace
+    bar(7, 30)                      # the same tenth: no new line
+    clock.now = 110.0
+    bar(30, 30)
+    assert log.getvalue().splitlines() == [
+        "ensemble: 6/30 runs  20.0%     2.0 s  (about 8 s left)",
+        "ensemble: 30/30 runs 100.0%    10.0 s"]
+    quick = io.StringIO()
+    fast = ProgressBar("x", stream=quick, clock=clock)
+    fast(5, 5)                      # finished within the delay: never shown
+    assert quick.getvalue() == ""
+
+
+def test_progress_bar_redraws_in_place_on_a_terminal_at_most_rate_hz():
+    clock, tty = _Clock(), _Tty()
+    bar = ProgressBar("sweep", stream=tty, clock=clock, rate_hz=10.0)
+    clock.now = 101.0
+    bar(1, 4)
+    clock.now = 101.05              # within 1 / 10 s of the last draw: skipped
+    bar(2, 4)
+    clock.now = 101.2
+    bar(4, 4)
+    text = tty.getvalue()
+    assert text.count("\r") == 2 and text.endswith("\n")
+    assert "[######..................] sweep: 1/4 runs  25.0%" in text
+    assert "[########################] sweep: 4/4 runs 100.0%" in text
 
 
 def test_spread_of_reproductions(tmp_path):

@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pandas as pd
 import pytest
@@ -83,7 +82,26 @@ def test_store_resumes_and_fresh_start_discards(tmp_path):
     assert ChunkStore(tmp_path / "c", resume=False).done(tasks) == 0
 
 
+KILL_AFTER_FIVE_CHUNKS = """
+import os, signal, sys
+from pathlib import Path
+import analysis as an, sim
+from analysis.experiments import RunOptions
+
+def stop(done_runs, total_runs):  # called once a finished chunk is saved
+    if done_runs >= 10:  # 5 chunks of 2 runs
+        os.kill(os.getpid(), signal.SIGKILL)
+
+out = Path(sys.argv[2])
+an.malicious_sweep(sim.Scenario.load(sys.argv[1]), 40, 9, [0.0, 0.2, 0.4], progress=stop,
+                   options=RunOptions(backend="gtsam", chunk_runs=2,
+                                      cache_dir=out / ".chunks"))
+"""
+
+
 def test_killed_sweep_resumes_to_the_same_csvs(tmp_path):
+    """A sweep SIGKILLed by a hook right after its fifth chunk is saved (no race with a clock)
+    leaves exactly five whole chunks; the CLI's --resume then writes the same bytes."""
     cfg = tmp_path / "fast.toml"
     cfg.write_text("[world]\nepochs = 10\n")
     common = ["malicious", "--runs", "40", "--seed", "9", "--fractions", "0,0.2,0.4",
@@ -91,16 +109,11 @@ def test_killed_sweep_resumes_to_the_same_csvs(tmp_path):
     rc, _, err = run_cli(*common, "--out", str(tmp_path / "whole"))
     assert rc == 0, err
     out = tmp_path / "killed"
-    proc = fg(*common, "--out", str(out))
+    killed = subprocess.run([sys.executable, "-c", KILL_AFTER_FIVE_CHUNKS, str(cfg), str(out)],
+                            capture_output=True, text=True, timeout=600)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
     chunks = out / ".chunks" / "malicious"
-    for _ in range(6000):  # poll for up to ~5 minutes
-        if chunks.exists() and len(list(chunks.glob("chunk-*.pkl"))) >= 5:
-            break
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.communicate()
-    done = len(list(chunks.glob("chunk-*.pkl")))
-    assert 5 <= done < 60, done  # killed midway: 60 chunks in all
+    assert len(list(chunks.glob("chunk-*.pkl"))) == 5  # of 60
     assert not (out / "malicious_sweep.csv").exists()
     assert not list(chunks.glob("*.tmp"))  # nothing half-written is left as a chunk
     rc, _, err = run_cli(*common, "--out", str(out), "--resume")

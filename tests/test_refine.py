@@ -182,15 +182,29 @@ def _finite(state):
 
 @pytest.mark.parametrize("config", [DEFAULT, PAPER], ids=["default", "paper"])
 def test_neighbour_coincident_with_iterate(config):
+    # Neighbour 0 sits on the prior mean, so its range has no direction at the start and is
+    # skipped in that step; neighbour 1 pulls along -x, after which both count. Along x
+    # (x < 5) the cost is (x - 5)^2 + 4 (3 - x)^2 + 4 (4.5 - x)^2 (sigma 0.5 m): its minimum is
+    # 18 x = 70, and H = 1 + 4 + 4 = 9 there; y and z keep the prior's unit variance.
     prior = fr.Prior([5.0, 5.0, 5.0], np.eye(3))
     nbs = [fr.Neighbour(0, [5.0, 5.0, 5.0], 2.0, 0.5), fr.Neighbour(1, [9.0, 5.0, 5.0], 4.5, 0.5)]
     state = fr.refine_uav(prior, nbs, config)
-    assert _finite(state)
+    assert state.converged and state.used == (0, 1)
+    np.testing.assert_allclose(state.position, [70.0 / 18.0, 5.0, 5.0], atol=2e-7)
+    want = np.diag([1.0 / 9.0, 1.0, 1.0])
+    if config.covariance_rule == "damped":  # (H + 1e-3 I)^-1, H with the jittered prior
+        want = np.linalg.inv(np.diag([1.0 / (1 + 1e-6) + 8.0, 1.0 / (1 + 1e-6),
+                                      1.0 / (1 + 1e-6)]) + 1e-3 * np.eye(3))
+    np.testing.assert_allclose(state.covariance, want, rtol=1e-6, atol=1e-12)
 
 
 @pytest.mark.parametrize("config", [DEFAULT, PAPER], ids=["default", "paper"])
 @pytest.mark.parametrize("layout", ["collinear", "coplanar"])
 def test_degenerate_geometry_with_weak_prior(config, layout):
+    """Exact ranges, a prior of 10 km sigma: the ranges are fitted, and the directions they do
+    not observe keep a large variance. Collinear (all neighbours on the +x ray): x alone is
+    observed, by 5 ranges of sigma 0.3 m, so its variance is 0.09 / 5 m^2. Coplanar (all in
+    the UAV's z plane): z is the unobserved direction."""
     rng = np.random.default_rng(7)
     truth = np.array([10.0, 10.0, 10.0])
     if layout == "collinear":
@@ -202,7 +216,16 @@ def test_degenerate_geometry_with_weak_prior(config, layout):
            for j in range(5)]
     prior = fr.Prior(truth + [1.0, -2.0, 3.0], 1e8 * np.eye(3))
     state = fr.refine_uav(prior, nbs, config)
-    assert _finite(state)
+    residuals = [np.linalg.norm(state.position - nb.position) - nb.range for nb in nbs]
+    assert np.max(np.abs(residuals)) < 1e-3
+    values, vectors = np.linalg.eigh(state.covariance)
+    if layout == "collinear":
+        assert values[0] == pytest.approx(0.09 / 5, rel=1e-3)
+        assert abs(vectors[0, 0]) > 0.999            # ... along x
+        assert values[1] > 1e2
+    else:
+        assert values[1] < 1.0 < 10.0 < values[2]
+        assert abs(vectors[2, 2]) > 0.999            # the unobserved direction is z
 
 
 @pytest.mark.parametrize("config", [DEFAULT, PAPER], ids=["default", "paper"])
@@ -211,7 +234,12 @@ def test_prior_far_stronger_or_weaker_than_ranges(config, prior_sigma, rng):
     truth, prior, nbs = random_problem(rng, n_nb=6)
     prior = fr.Prior(prior.position, prior_sigma**2 * np.eye(3))
     state = fr.refine_uav(prior, nbs, config)
-    assert _finite(state)
+    if prior_sigma > 1.0:  # a prior that says nothing: the same answer started at the truth
+        again = fr.refine_uav(fr.Prior(truth, prior.covariance), nbs, TIGHT)
+        np.testing.assert_allclose(state.position, again.position, atol=1e-3)
+        info = hand_normal_matrix(again.position, prior, nbs)
+        np.testing.assert_allclose(np.linalg.inv(state.covariance), info, rtol=1e-2,
+                                   atol=1e-2 * np.abs(info).max())
     if prior_sigma < 1e-3:  # a millimetre-free prior wins
         np.testing.assert_allclose(state.position, prior.position, atol=1e-6)
 

@@ -193,3 +193,23 @@ def test_velocity_sensor_is_its_own_stream_and_both_backends_use_it():
     np.testing.assert_allclose(g.refined_err, b.refined_err, atol=1e-6)
     with pytest.raises(sim.ScenarioError, match="velocity_sigma_mps"):
         sim.Fixes(velocity_sigma_mps=-1.0)
+
+
+@pytest.mark.parametrize("n", [1000, 2500])
+def test_kd_tree_discovery_equals_brute_force(n):
+    """Above DENSE_DISCOVERY_MAX UAVs the links come from a k-d tree: the same ordered pairs, in
+    the same (i, j) order, as every pairwise distance checked by hand (numpy, all N^2)."""
+    from sim.world import DENSE_DISCOVERY_MAX, links_within
+
+    assert n > DENSE_DISCOVERY_MAX
+    rng = np.random.default_rng(n)
+    box = 50.0 * (n / 10) ** (1 / 3)  # the published density
+    pos = rng.uniform(0, box, (n, 3))
+    pos[1] = pos[0] + [20.0, 0.0, 0.0]  # a pair exactly at the 20 m radius is in range
+    i, j = links_within(pos, 20.0)
+    d2 = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(axis=2)
+    want_i, want_j = np.nonzero((d2 <= 400.0) & ~np.eye(n, dtype=bool))
+    np.testing.assert_array_equal(i, want_i)
+    np.testing.assert_array_equal(j, want_j)
+    assert {(0, 1), (1, 0)} <= set(zip(i.tolist(), j.tolist(), strict=True))
+    assert i.size > 2 * n  # about 2.3 neighbours each at this density: not an empty test
