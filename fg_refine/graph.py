@@ -114,8 +114,11 @@ class GraphLinearisation:
         return range(len(self.problems)) if idx is None else idx
 
     def normal(self, idx, p: np.ndarray):
-        pairs = [self.problems[b].normal(p[r]) for r, b in enumerate(self._rows(idx))]
-        return np.array([h for h, _ in pairs]), np.array([g for _, g in pairs])
+        rows = self._rows(idx)
+        h, g = np.empty((len(rows), 3, 3)), np.empty((len(rows), 3))
+        for r, b in enumerate(rows):
+            h[r], g[r] = self.problems[b].normal(p[r])
+        return h, g
 
     def cost(self, idx, p: np.ndarray) -> np.ndarray:
         return np.array([self.problems[b].cost(p[r]) for r, b in enumerate(self._rows(idx))])

@@ -138,10 +138,11 @@ def _chol_solve(chol, rhs: np.ndarray) -> np.ndarray:
     y0 = rhs[:, 0] / l00
     y1 = (rhs[:, 1] - l10 * y0) / l11
     y2 = (rhs[:, 2] - l20 * y0 - l21 * y1) / l22
-    x2 = y2 / l22
-    x1 = (y1 - l21 * x2) / l11
-    x0 = (y0 - l10 * x1 - l20 * x2) / l00
-    return np.stack([x0, x1, x2], axis=1)
+    out = np.empty((rhs.shape[0], 3))
+    out[:, 2] = x2 = y2 / l22
+    out[:, 1] = x1 = (y1 - l21 * x2) / l11
+    out[:, 0] = (y0 - l10 * x1 - l20 * x2) / l00
+    return out
 
 
 def inverse3(h: np.ndarray, damping: float) -> np.ndarray:

@@ -127,7 +127,7 @@ def _check_seed(seed) -> int:
 
 
 def run(scenario: Scenario, seed: int, run_index: int = 0, messages: list | None = None,
-        backend: str = "gtsam", cramer_rao: bool = True) -> pd.DataFrame:
+        backend: str = "batch", cramer_rao: bool = True) -> pd.DataFrame:
     """Simulate one run and return its tidy rows (``COLUMNS``), epoch-major, UAV-minor.
 
     ``messages``: if a list is given, one dict per message an honest UAV received is appended to

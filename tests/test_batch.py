@@ -242,7 +242,7 @@ def test_backends_agree_in_the_published_world():
     differences over epochs: rows agree to 1e-4 relative, every statistic to 1e-5 m."""
     s = sim.Scenario.paper()
     seeds = [1, 2, 3, 4]
-    a = pd.concat([sim.run(s, seed, run_index=r) for r, seed in enumerate(seeds)],
+    a = pd.concat([sim.run(s, seed, run_index=r, backend="gtsam") for r, seed in enumerate(seeds)],
                   ignore_index=True)
     b = sim.run_many_lockstep(s, seeds)
     first = a["epoch"] == 0
