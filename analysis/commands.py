@@ -59,8 +59,11 @@ def _fractions(text: str) -> list[float]:
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated fractions like 0,0.1,0.2, got {text!r}") from None
-    if not values or any(not 0.0 <= v <= 1.0 for v in values):
-        raise argparse.ArgumentTypeError(f"fractions must lie in [0, 1], got {text!r}")
+    if not values or any(not 0.0 <= v < 1.0 for v in values):
+        raise argparse.ArgumentTypeError(
+            f"fractions must lie in [0, 1) (1 leaves no honest UAV), got {text!r}")
+    if len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"fractions must not repeat, got {text!r}")
     return values
 
 

@@ -26,7 +26,7 @@ import pandas as pd
 import sim
 
 from .chunks import REDUCERS, Task, as_frame, compute
-from .io import atomic_write
+from .io import OutputError, atomic_write
 
 __all__ = ["Task", "EXECUTORS", "REDUCERS", "ExecutorError", "ChunkStore", "Runner",
            "run_tasks", "make_tasks", "compute", "DEFAULT_CHUNK_RUNS"]
@@ -58,20 +58,33 @@ class ChunkStore:
 
     def __init__(self, directory: str | Path, resume: bool = False) -> None:
         self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
-        if not resume:
-            for old in self.directory.glob("chunk-*.pkl"):
-                old.unlink()
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            if not resume:
+                for old in self.directory.glob("chunk-*.pkl"):
+                    old.unlink()
+        except OSError as exc:
+            raise OutputError(f"cannot keep chunks in {self.directory}: "
+                              f"{exc.strerror or exc}") from None
 
     def _path(self, task: Task) -> Path:
         return self.directory / f"chunk-{task.key()}.pkl"
 
     def load(self, task: Task) -> pd.DataFrame | None:
+        """The stored result of ``task``, or None when there is none or it is damaged (a
+        damaged chunk is removed, and the task is computed again)."""
         path = self._path(task)
-        if not path.exists():
+        if not path.is_file():
             return None
-        with open(path, "rb") as fh:
-            return pickle.load(fh)
+        try:
+            with open(path, "rb") as fh:
+                result = pickle.load(fh)
+        except Exception:  # truncated, empty or foreign bytes: whatever unpickling raises
+            result = None
+        if not isinstance(result, pd.DataFrame):
+            path.unlink(missing_ok=True)
+            return None
+        return result
 
     def save(self, task: Task, result: pd.DataFrame) -> None:
         def write(tmp: str) -> None:
@@ -93,7 +106,7 @@ def _dask_client(jobs: int, scheduler: str | None):
     if scheduler:
         try:
             return Client(scheduler, timeout="10s"), None
-        except OSError as exc:
+        except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
             raise ExecutorError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
                            dashboard_address=None, silence_logs=logging.ERROR)

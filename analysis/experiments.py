@@ -85,6 +85,9 @@ def _execute(plans: Sequence[_Plan], options: RunOptions | None, progress: Progr
     """Run the chunks of every plan in one go (so a pool stays busy across experiments), then
     assemble each plan's result."""
     options = options or RunOptions()
+    for plan in plans:
+        for _, scenario in plan.parts:
+            check_work(scenario, len(plan.seeds), options)
     tasks, owner, stores = [], [], []
     for k, plan in enumerate(plans):
         store = options.store(plan.name)
@@ -110,6 +113,27 @@ def _execute(plans: Sequence[_Plan], options: RunOptions | None, progress: Progr
     return out
 
 
+#: The most runs of one experiment (their seeds alone take a minute to make and 80 MB).
+MAX_RUNS = 10_000_000
+
+#: Work longer than this (seconds, estimated from the measured cost of a run) is refused at
+#: once: 30 days.
+MAX_WORK_S = 30 * 24 * 3600.0
+
+
+def check_work(scenario: sim.Scenario, runs: int, options: RunOptions | None = None) -> None:
+    """Refuse, with the estimate, ``runs`` runs that would take longer than MAX_WORK_S on this
+    machine, or a chunk of them that would not fit in its memory."""
+    options = options or RunOptions()
+    _, seconds = sim.footprint(scenario, runs, options.backend)
+    if seconds > MAX_WORK_S:
+        raise sim.ScenarioError(
+            f"{runs} runs of {scenario.world.n_uavs} UAVs x {scenario.world.epochs} epochs would "
+            f"take about {seconds / 86400:.3g} days here (the limit is "
+            f"{MAX_WORK_S / 86400:.0f}); use fewer runs")
+    sim.check_footprint(scenario, min(runs, options.chunk_runs), options.backend)
+
+
 def run_seeds(master_seed: int, runs: int) -> list[int]:
     """The seed of each run: word 0 of SeedSequence((master_seed, r)), independent of ``runs``."""
     if isinstance(master_seed, bool) or not isinstance(master_seed, int | np.integer) \
@@ -117,6 +141,11 @@ def run_seeds(master_seed: int, runs: int) -> list[int]:
         raise sim.ScenarioError(f"seed must be a non-negative integer, got {master_seed!r}")
     if isinstance(runs, bool) or not isinstance(runs, int | np.integer) or runs < 1:
         raise sim.ScenarioError(f"runs must be a positive integer, got {runs!r}")
+    if runs > MAX_RUNS:
+        raise sim.ScenarioError(
+            f"runs = {runs} is more than one experiment takes (at most {MAX_RUNS}; the published "
+            f"world alone would need about {runs * 5e-3 / 86400:.3g} days); split the sweep "
+            "over several master seeds")
     return [int(np.random.SeedSequence((int(master_seed), r)).generate_state(1)[0])
             for r in range(int(runs))]
 
@@ -289,11 +318,14 @@ class SweepResult:
 def _fractions(fractions: Sequence[float]) -> list[float]:
     out = []
     for f in fractions:
-        if isinstance(f, bool) or not isinstance(f, int | float) or not 0.0 <= f <= 1.0:
-            raise sim.ScenarioError(f"fractions must lie in [0, 1], got {f!r}")
+        if isinstance(f, bool) or not isinstance(f, int | float) or not 0.0 <= f < 1.0:
+            raise sim.ScenarioError(f"fractions must lie in [0, 1) (1 leaves no honest UAV), "
+                                    f"got {f!r}")
         out.append(float(f))
     if not out:
         raise sim.ScenarioError("fractions must not be empty")
+    if len(set(out)) != len(out):
+        raise sim.ScenarioError(f"fractions must not repeat, got {list(fractions)!r}")
     return out
 
 

@@ -17,6 +17,16 @@ from .errors import FgRefineError
 #: Relative tolerance for the symmetry check of a covariance: |C - C^T| <= tol * max|C|.
 SYMMETRY_RTOL = 1e-8
 
+#: Physical bounds of the inputs. Coordinates and ranges: 1e8 m (a quarter of the way to the
+#: Moon; any local frame of a swarm is far inside it, and squares stay far from overflow).
+#: Variances: a standard deviation from 0.1 micrometre to 1e8 m. Range sigmas: at least 1
+#: micrometre (below any ranging radio). Times: |t| <= 1e12 s (31,700 years).
+MAX_COORDINATE_M = 1e8
+MIN_VARIANCE_M2 = 1e-14
+MAX_VARIANCE_M2 = 1e16
+MIN_RANGE_SIGMA_M = 1e-6
+MAX_TIME_S = 1e12
+
 
 def _short(value: Any) -> str:
     text = np.array2string(np.asarray(value), precision=6, threshold=12) if isinstance(
@@ -35,6 +45,9 @@ def position3(name: str, value: Any) -> np.ndarray:
         raise FgRefineError(f"{name} must have shape (3,), got shape {arr.shape}: {_short(value)}")
     if not np.all(np.isfinite(arr)):
         raise FgRefineError(f"{name} must be finite, got {_short(arr)}")
+    if np.abs(arr).max() > MAX_COORDINATE_M:
+        raise FgRefineError(f"{name} must lie within {MAX_COORDINATE_M:g} m of the origin (use "
+                            f"a local frame), got {_short(arr)}")
     arr.flags.writeable = False
     return arr
 
@@ -56,13 +69,12 @@ def covariance3(name: str, value: Any) -> np.ndarray:
             f"{name} must be symmetric, got max |C - C^T| = {asym:.3g} for {_short(arr)}"
         )
     arr = 0.5 * (arr + arr.T)
-    try:
-        np.linalg.cholesky(arr)
-    except np.linalg.LinAlgError:
-        eig = np.linalg.eigvalsh(arr)
-        raise FgRefineError(
-            f"{name} must be positive definite, got eigenvalues {_short(eig)}"
-        ) from None
+    eig = np.linalg.eigvalsh(arr)
+    if not eig[0] > 0.0:
+        raise FgRefineError(f"{name} must be positive definite, got eigenvalues {_short(eig)}")
+    if eig[0] < MIN_VARIANCE_M2 or eig[-1] > MAX_VARIANCE_M2:
+        raise FgRefineError(f"{name} must have variances in [{MIN_VARIANCE_M2:g}, "
+                            f"{MAX_VARIANCE_M2:g}] m^2, got eigenvalues {_short(eig)}")
     arr.flags.writeable = False
     return arr
 
@@ -105,3 +117,8 @@ def boolean(name: str, value: Any) -> bool:
     if not isinstance(value, bool | np.bool_):
         raise FgRefineError(f"{name} must be a bool, got {value!r}")
     return bool(value)
+
+
+def time_s(name: str, value: Any) -> float:
+    """A time in seconds, finite and within MAX_TIME_S of 0."""
+    return real(name, value, low=-MAX_TIME_S, high=MAX_TIME_S)

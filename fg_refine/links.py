@@ -110,16 +110,23 @@ def natural_rank(ids) -> np.ndarray:
     return rank
 
 
+#: A message stamped more than this many seconds after ``now`` comes from a clock that is
+#: wrong: it is dropped, as a stale one is (small skews between clocks are tolerated).
+FUTURE_STAMP_S = 0.1
+
+
 def select_columns(present: np.ndarray, quality: np.ndarray, stamp: np.ndarray,
                    tie: np.ndarray, now: float | None, max_age_s: float,
                    min_quality: float) -> tuple[np.ndarray, np.ndarray]:
     """Selection for B UAVs x C candidate columns: which candidates are usable (``present``,
-    fresh: now - stamp <= max_age_s where both are known (stamp NaN: unknown), quality >=
-    min_quality) and every row's columns best first (highest quality, ties by ``tie``
-    ascending, unusable ones last). Returns (order (B, C), usable (B, C))."""
+    fresh: now - stamp <= max_age_s and not stamped more than FUTURE_STAMP_S after now, where
+    both are known (stamp NaN: unknown), quality >= min_quality) and every row's columns best
+    first (highest quality, ties by ``tie`` ascending, unusable ones last). Returns (order
+    (B, C), usable (B, C))."""
     valid = present.copy()
     if now is not None:
-        valid &= ~(np.isfinite(stamp) & (now - stamp > max_age_s))
+        age = now - stamp
+        valid &= ~(np.isfinite(stamp) & ((age > max_age_s) | (age < -FUTURE_STAMP_S)))
     valid &= quality >= min_quality
     neg_q = np.where(valid, -quality, np.inf)
     order = np.lexsort((np.where(valid, tie, np.iinfo(np.int64).max), neg_q), axis=-1)
@@ -133,7 +140,8 @@ def select_neighbours(
     now: float | None = None,
     max_age_s: float = math.inf,
 ) -> list[Neighbour]:
-    """The neighbours a UAV keeps: fresh ones (now - stamp <= max_age_s, when both are known),
+    """The neighbours a UAV keeps: fresh ones (now - stamp <= max_age_s, and not from the future
+    by more than FUTURE_STAMP_S, when both are known),
     with quality (their ``weight``) >= min_quality, the best ``max_neighbours`` of them, best first
     (ties by id: ints before strs, each in its natural order).
     """

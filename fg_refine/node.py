@@ -160,6 +160,13 @@ class SwarmNodes:
         self.motion6 = motion.start(config.motion, self.position, self.covariance)
 
     def _dt(self, now: float | None) -> float | None:
+        """Seconds since the previous step (None when either is unknown); time may not run
+        backwards."""
+        if now is not None:
+            now = v.time_s("now", now)
+            if self._last_now is not None and now < self._last_now:
+                raise FgRefineError(f"now = {now!r} s is before the previous step's "
+                                    f"{self._last_now!r} s; time must not run backwards")
         dt = now - self._last_now if (now is not None and self._last_now is not None) else None
         if now is not None:
             self._last_now = now
@@ -441,7 +448,6 @@ class UavNode:
         """
         arrays = _fix_arrays(fix)
         cand, items = self._candidates(check_neighbours(neighbours))
-        now = None if now is None else v.real("now", now)
         out = self._core.step(*arrays, cand, now, *_velocity_arrays(velocity))
         by_key = {self.trust.key(nb.id): nb.id for nb in items}
         selected = tuple(by_key[int(k)] for k in out.selected[0] if k >= 0)

@@ -60,7 +60,7 @@ class Neighbour:
     id : int or str, unique among the neighbours of one call.
     position : (3,) array_like, metres — p^_j(t), the position j reports.
     range : metres, >= 0 — d^_ij(t), the measured distance from i to j.
-    range_sigma : metres, > 0 — sigma_d,ij(t), the standard deviation of that range.
+    range_sigma : metres, >= 1e-6 — sigma_d,ij(t), the standard deviation of that range.
     weight : in [0, 1] — omega_ij(t). In :func:`~fg_refine.refine_uav` it scales the range noise
         (sigma = range_sigma / sqrt(weight)) and 0 drops the neighbour; :class:`~fg_refine.UavNode`
         reads it as the link quality q_ij (eq. 3) and multiplies it by trust.
@@ -81,10 +81,12 @@ class Neighbour:
         object.__setattr__(self, "id", nid)
         label = f"Neighbour(id={nid!r})"
         object.__setattr__(self, "position", v.position3(f"{label}.position", self.position))
-        object.__setattr__(self, "range", v.real(f"{label}.range", self.range, low=0.0))
+        object.__setattr__(self, "range", v.real(f"{label}.range", self.range, low=0.0,
+                                                 high=v.MAX_COORDINATE_M))
         object.__setattr__(
             self, "range_sigma",
-            v.real(f"{label}.range_sigma", self.range_sigma, low=0.0, low_open=True),
+            v.real(f"{label}.range_sigma", self.range_sigma, low=v.MIN_RANGE_SIGMA_M,
+                   high=v.MAX_COORDINATE_M),
         )
         object.__setattr__(
             self, "weight", v.real(f"{label}.weight", self.weight, low=0.0, high=1.0)
@@ -94,7 +96,7 @@ class Neighbour:
                 self, "covariance", v.covariance3(f"{label}.covariance", self.covariance)
             )
         if self.stamp is not None:
-            object.__setattr__(self, "stamp", v.real(f"{label}.stamp", self.stamp))
+            object.__setattr__(self, "stamp", v.time_s(f"{label}.stamp", self.stamp))
 
     def with_covariance(self, covariance: np.ndarray) -> Neighbour:
         """A copy reporting another covariance (m^2; validated)."""

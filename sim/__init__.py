@@ -2,7 +2,17 @@
 ranging, adversaries, message exchange) and the run loop that yields tidy tables."""
 
 from .adversary import ATTACK_MODELS, Spoofing, make_attack
-from .run import BACKENDS, COLUMNS, frame_of, node_config, run, run_many_arrays, run_many_lockstep
+from .run import (
+    BACKENDS,
+    COLUMNS,
+    check_footprint,
+    footprint,
+    frame_of,
+    node_config,
+    run,
+    run_many_arrays,
+    run_many_lockstep,
+)
 from .scenario import (
     ATTACKS,
     PRESETS,
@@ -37,6 +47,8 @@ __all__ = [
     "ScenarioError",
     "World",
     "node_config",
+    "footprint",
+    "check_footprint",
     "run",
     "run_many_arrays",
     "run_many_lockstep",

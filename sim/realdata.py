@@ -125,6 +125,9 @@ def load_murp_trial(folder, column: str = "r") -> MurpTrial:
     files = sorted(folder.glob("*.csv"))
     if not files:
         raise RealDataError(f"{folder}: no CSV files")
+    for path in files:
+        if not path.is_file():
+            raise RealDataError(f"{path}: not a file (a MURP trial folder holds pair CSVs)")
     tables: dict[tuple[int, int], pd.DataFrame] = {}
     paths: dict[tuple[int, int], Path] = {}
     trial = None
@@ -141,8 +144,11 @@ def load_murp_trial(folder, column: str = "r") -> MurpTrial:
         trial = m["trial"]
         try:
             frame = pd.read_csv(path)
-        except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
+        except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError,
+                OSError) as exc:
             raise RealDataError(f"{path}: unreadable CSV ({exc})") from None
+        if len(frame) < 2:
+            raise RealDataError(f"{path}: {len(frame)} data rows (a trial needs at least two)")
         need = ("t", *_POSE, column)
         missing = [c for c in need if c not in frame.columns]
         if missing:
@@ -244,12 +250,17 @@ class PlazaData:
     td_reordered: int = 0
 
 
-def _plaza_array(path, mat, key: str, width: int) -> np.ndarray:
+def _plaza_array(path, mat, key: str, width: int, min_rows: int = 1) -> np.ndarray:
     if key not in mat:
         raise RealDataError(f"{path}: no variable {key!r}")
-    arr = np.asarray(mat[key], dtype=float)
+    try:
+        arr = np.asarray(mat[key], dtype=float)
+    except (ValueError, TypeError):
+        raise RealDataError(f"{path}: {key} holds something other than numbers") from None
     if arr.ndim != 2 or arr.shape[1] != width:
         raise RealDataError(f"{path}: {key} must have {width} columns, has shape {arr.shape}")
+    if arr.shape[0] < min_rows:
+        raise RealDataError(f"{path}: {key} has {arr.shape[0]} rows, needs at least {min_rows}")
     bad = ~np.isfinite(arr).all(axis=1)
     _bad_row(f"{path} [{key}]", "any", bad, "is not a finite number")
     return arr
@@ -276,43 +287,72 @@ def _plaza_txt(path: Path, width: int) -> np.ndarray:
     return np.array(rows)
 
 
+#: The longest range a UWB link measures (m): beyond it a range is a logging error, refused
+#: with its row (UWB radios reach a few hundred metres outdoors).
+MAX_UWB_RANGE_M = 1000.0
+
+
+def _read_mat(path: Path) -> dict:
+    from scipy.io import loadmat
+
+    try:
+        return loadmat(path)
+    except Exception as exc:  # empty, text, truncated: whatever the MATLAB reader raises
+        raise RealDataError(f"{path}: not a readable MATLAB file ({exc})") from None
+
+
+def _check_plaza(path, gt, dr, drp, td, tl, dr_src, td_src) -> None:
+    """Row checks across the tables; errors name the file (and table) a bad row is in."""
+    for src, key, arr in ((path, "GT", gt), (dr_src, "DR", dr), (path, "DRp", drp)):
+        _bad_row(f"{src} [{key}]", "time", np.r_[False, np.diff(arr[:, 0]) <= 0],
+                 "does not increase")
+    if dr.shape[0] < drp.shape[0] - 1:
+        raise RealDataError(f"{dr_src} [DR]: {dr.shape[0]} rows, but DRp in {path} has "
+                            f"{drp.shape[0]}: each DRp step after the first needs its DR row")
+    _bad_row(f"{path} [TL]", "id", tl[:, 0] != np.round(tl[:, 0]), "is not an integer id")
+    _bad_row(f"{td_src} [TD]", "beacon", td[:, 2] != np.round(td[:, 2]),
+             "is not an integer beacon id")
+    _bad_row(f"{td_src} [TD]", "beacon", ~np.isin(td[:, 2], tl[:, 0]), "names a beacon not in TL")
+    _bad_row(f"{td_src} [TD]", "range", td[:, 3] < 0, "is a negative range")
+    _bad_row(f"{td_src} [TD]", "range", td[:, 3] > MAX_UWB_RANGE_M,
+             f"is beyond any UWB link ({MAX_UWB_RANGE_M:g} m)")
+    lo, hi = max(gt[0, 0], drp[0, 0]) - 1.0, min(gt[-1, 0], drp[-1, 0]) + 1.0
+    _bad_row(f"{td_src} [TD]", "time", (td[:, 0] < lo) | (td[:, 0] > hi),
+             f"lies outside the truth and dead-reckoning times [{lo + 1:.3f}, {hi - 1:.3f}] s")
+
+
 def load_plaza(path) -> PlazaData:
     """Read Plaza 1: ``Plaza1_.mat`` (MATLAB v5: GT, DR, DRp, TD, TL), or a folder holding it,
     in which case ``Plaza1_DR.txt`` and ``Plaza1_TD.txt``, when present, supply DR and TD (the
-    .mat still supplies the truth, the beacons and the dead-reckoned path)."""
+    .mat still supplies the truth, the beacons and the dead-reckoned path). Every table is
+    checked row by row (finite, times increasing, ranges in [0, MAX_UWB_RANGE_M], beacon ids
+    integers of TL, ranges within the truth's time span); an error names the file and row."""
     path = Path(path)
     folder = path if path.is_dir() else None
     if folder is not None:
         path = folder / "Plaza1_.mat"
     if not path.is_file():
         raise RealDataError(f"{path}: no such file (expected Plaza1_.mat)")
-    from scipy.io import loadmat
-
-    try:
-        mat = loadmat(path)
-    except (ValueError, OSError, NotImplementedError) as exc:
-        raise RealDataError(f"{path}: not a readable MATLAB file ({exc})") from None
-    gt = _plaza_array(path, mat, "GT", 4)
+    mat = _read_mat(path)
+    gt = _plaza_array(path, mat, "GT", 4, min_rows=2)
     dr = _plaza_array(path, mat, "DR", 3)
-    drp = _plaza_array(path, mat, "DRp", 4)
+    drp = _plaza_array(path, mat, "DRp", 4, min_rows=2)
     td = _plaza_array(path, mat, "TD", 4)
     tl = _plaza_array(path, mat, "TL", 3)
+    dr_src = td_src = path
     if folder is not None:
         if (folder / "Plaza1_DR.txt").is_file():
-            dr = _plaza_txt(folder / "Plaza1_DR.txt", 3)
+            dr_src = folder / "Plaza1_DR.txt"
+            dr = _plaza_txt(dr_src, 3)
         if (folder / "Plaza1_TD.txt").is_file():
-            td = _plaza_txt(folder / "Plaza1_TD.txt", 4)
-    for key, arr in (("GT", gt), ("DR", dr), ("DRp", drp)):
-        _bad_row(f"{path} [{key}]", "time", np.r_[False, np.diff(arr[:, 0]) <= 0],
-                 "does not increase")
+            td_src = folder / "Plaza1_TD.txt"
+            td = _plaza_txt(td_src, 4)
     # Ranges are time-stamped events; the public TD holds two blocks out of time order (rows
     # 1989 and 2867 step back 64 s and 50 s), so they are put in time order (stable) here.
     reordered = int(np.sum(np.diff(td[:, 0]) < 0))
+    _check_plaza(path, gt, dr, drp, td, tl, dr_src, td_src)
     td = td[np.argsort(td[:, 0], kind="stable")]
     beacons = {int(row[0]): (float(row[1]), float(row[2])) for row in tl}
-    unknown = ~np.isin(td[:, 2].astype(int), list(beacons))
-    _bad_row(f"{path} [TD]", "beacon", unknown, "names a beacon not in TL")
-    _bad_row(f"{path} [TD]", "range", td[:, 3] < 0, "is a negative range")
     return PlazaData(gt, dr, drp, td, beacons, str(path), reordered)
 
 

@@ -11,6 +11,8 @@ arrays. The two backends are the node's two solver engines and give the same tab
 
 from __future__ import annotations
 
+import math
+import os
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -26,7 +28,7 @@ if TYPE_CHECKING:  # pandas is imported where a frame is made: pool workers star
     import pandas as pd
 
 __all__ = ["run", "run_many_lockstep", "run_many_arrays", "frame_of", "COLUMNS", "BACKENDS",
-           "node_config"]
+           "node_config", "footprint", "check_footprint"]
 
 #: Estimator backends of the run loop.
 BACKENDS = ("gtsam", "batch")
@@ -118,6 +120,43 @@ def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario)
                 j[:, c, r] += term
         out.append(_trace_inverse(j))
     return out[0], out[1]
+
+
+#: Measured cost of one UAV-epoch (docs/benchmarks.md, 2 cores): seconds by engine, and bytes
+#: of the tidy arrays plus the epoch's working arrays per candidate message.
+SECONDS_PER_UAV_EPOCH = {"batch": 1e-5, "gtsam": 5e-4}
+BYTES_PER_UAV_EPOCH = 8 * len(COLUMNS)
+BYTES_PER_MESSAGE = 1200
+
+
+def _memory_bytes() -> int:
+    """This machine's physical memory (bytes)."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tuple[float, float]:
+    """(bytes, seconds): the memory of simulating ``runs`` runs together and their time, from
+    the measured costs above and the expected neighbours of a UAV (the link sphere's share of
+    the box, at most N - 1; the all-pairs matrix of small swarms counted too)."""
+    w, r = scenario.world, scenario.links.radius_m
+    n = w.n_uavs
+    share = min(1.0, 4.0 / 3.0 * math.pi * r**3 / w.box_m**3)
+    heard = max(1.0, min(n - 1.0, share * n))
+    uav_epochs = float(runs) * w.epochs * n
+    per_epoch = float(runs) * n * (3.0 * heard * BYTES_PER_MESSAGE + (n * 24.0 if n <= 200 else 0))
+    return (uav_epochs * BYTES_PER_UAV_EPOCH + per_epoch,
+            uav_epochs * SECONDS_PER_UAV_EPOCH[backend] * (1.0 + heard / 3.0))
+
+
+def check_footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> None:
+    """Refuse, at once and with the estimate, work whose memory exceeds this machine's."""
+    need, _ = footprint(scenario, runs, backend)
+    have = _memory_bytes()
+    if need > have:
+        raise fr.FgRefineError(
+            f"{runs} run(s) of {scenario.world.n_uavs} UAVs x {scenario.world.epochs} epochs "
+            f"need about {need / 2**30:.3g} GiB at once; this machine has "
+            f"{have / 2**30:.3g} GiB (use fewer UAVs, epochs or runs per chunk)")
 
 
 def _check_seed(seed) -> int:
@@ -296,6 +335,7 @@ def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 
         raise fr.FgRefineError(
             f"the recorded world has truth of shape {world.truth.shape}; the scenario's world "
             f"section asks for ({w.epochs}, {w.n_uavs}, 3) (epochs, n_uavs, 3)")
+    check_footprint(scenario, len(seeds), backend)
     sw = SimWorld(scenario, seeds, world, messages, run_offset)
     config = node_config(scenario)
     b = sw.r_count * sw.n

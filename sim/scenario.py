@@ -46,6 +46,11 @@ def _check(cond: bool, key: str, value: Any, need: str) -> None:
         raise ScenarioError(f"{key} must be {need}, got {value!r}")
 
 
+#: No real scenario value exceeds this in magnitude in its unit (metres, seconds, dB, ...):
+#: far beyond any swarm, and far from float overflow in the products the simulator forms.
+MAX_SCENARIO_VALUE = 1e7
+
+
 def _num(key: str, value: Any, low: float | None = None, high: float | None = None,
          low_open: bool = False, integer: bool = False, allow_inf: bool = False) -> None:
     kind = int if integer else (int, float)
@@ -58,6 +63,9 @@ def _num(key: str, value: Any, low: float | None = None, high: float | None = No
                f"{'>' if low_open else '>='} {low}")
     if high is not None:
         _check(value <= high, key, value, f"<= {high}")
+    if not integer:  # counts are bounded by the machine (sim.check_footprint), not here
+        _check(not math.isfinite(value) or abs(value) <= MAX_SCENARIO_VALUE, key, value,
+               f"at most {MAX_SCENARIO_VALUE:g} in magnitude")
 
 
 @dataclass(frozen=True)
@@ -358,6 +366,13 @@ class Scenario:
     adversary: Adversary = field(default_factory=Adversary)
     refine: Refine = field(default_factory=Refine)
 
+    def __post_init__(self) -> None:
+        n, f = self.world.n_uavs, self.adversary.fraction
+        if int(round(f * n)) >= n:
+            raise ScenarioError(f"adversary.fraction = {f!r} makes all {n} UAVs malicious: no "
+                                "honest UAV is left to measure; use a fraction below "
+                                f"{(n - 0.5) / n:.3g}")
+
     @classmethod
     def paper(cls) -> Scenario:
         """The published setup (experiment 1's world: 10 UAVs, 20 % spoofers, paper preset)."""
@@ -419,6 +434,8 @@ class Scenario:
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise ScenarioError(f"cannot read scenario file {path}: {exc.strerror}") from None
+        except UnicodeDecodeError:
+            raise ScenarioError(f"{path}: not a text file (a scenario is TOML in UTF-8)") from None
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:

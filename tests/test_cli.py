@@ -109,7 +109,7 @@ def test_config_and_preset(tmp_path):
     "args, needle",
     [
         (["ensemble", "--runs", "0"], "--runs: expected a positive integer, got '0'"),
-        (["malicious", "--fractions", "0,2"], "fractions must lie in [0, 1]"),
+        (["malicious", "--fractions", "0,2"], "fractions must lie in [0, 1)"),
         (["malicious", "--fractions", "a,b"], "expected comma-separated fractions"),
         (["run", "--seed", "-4"], "expected a non-negative integer"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),
