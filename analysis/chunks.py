@@ -19,13 +19,32 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
 import sim
 
-__all__ = ["Task", "REDUCERS", "compute", "as_frame"]
+__all__ = ["Task", "REDUCERS", "compute", "as_frame", "watch_parent"]
+
+#: How often a pool worker checks that the process that started it is still there (s).
+PARENT_POLL_S = 0.5
+
+
+def watch_parent(parent_pid: int) -> None:
+    """A pool worker's initializer: a daemon thread that ends the worker once its parent is
+    gone (killed without a chance to stop the pool), so no worker outlives the command and
+    keeps its output pipes open."""
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="fg-refine-parent-watch", daemon=True).start()
 
 #: Part of every chunk's key: bump it when what a chunk holds changes, so that ``--resume``
 #: never mixes chunks of two formats.

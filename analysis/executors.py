@@ -25,7 +25,7 @@ import pandas as pd
 
 import sim
 
-from .chunks import REDUCERS, Task, as_frame, compute
+from .chunks import REDUCERS, Task, as_frame, compute, watch_parent
 from .io import OutputError, atomic_write
 
 __all__ = ["Task", "EXECUTORS", "REDUCERS", "ExecutorError", "ChunkStore", "Runner",
@@ -223,7 +223,9 @@ class Runner:
                 self._saved_env[name] = os.environ.get(name)
                 os.environ.setdefault(name, "1")
             self._pool = ProcessPoolExecutor(max_workers=workers,
-                                             mp_context=multiprocessing.get_context("spawn"))
+                                             mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=watch_parent,
+                                             initargs=(os.getpid(),))
         lock = threading.Lock()
         errors: list[BaseException] = []
 

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -120,6 +121,39 @@ def test_killed_sweep_resumes_to_the_same_csvs(tmp_path):
     assert rc == 0, err
     for name in ("malicious_sweep.csv", "malicious_runs.csv"):
         assert (out / name).read_bytes() == (tmp_path / "whole" / name).read_bytes()
+
+
+KILL_PARENT_OF_POOL = """
+import os, signal, sys
+from pathlib import Path
+import analysis as an, sim
+from analysis.experiments import RunOptions
+
+def stop(done_runs, total_runs):  # a chunk is done: the pool's worker is up; die abruptly
+    pool = options.runner._pool
+    Path(sys.argv[1]).write_text(" ".join(str(p) for p in pool._processes))
+    os.kill(os.getpid(), signal.SIGKILL)
+
+with an.executors.Runner("process", 2) as runner:
+    options = RunOptions(executor="process", jobs=2, chunk_runs=1, runner=runner)
+    an.ensemble(sim.Scenario.paper(), 40, 1, progress=stop, options=options)
+"""
+
+
+def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
+    pids_file = tmp_path / "workers"
+    proc = subprocess.Popen([sys.executable, "-c", KILL_PARENT_OF_POOL, str(pids_file)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # the pipes close only when every process holding them is gone: orphans would hang here
+    proc.communicate(timeout=120)
+    assert proc.returncode == -signal.SIGKILL
+    pids = [int(p) for p in pids_file.read_text().split()]
+    assert pids
+    for pid in pids:  # gone, or a zombie waiting for whoever adopted it to reap it
+        status = Path(f"/proc/{pid}/status")
+        if status.exists():
+            state = next(x for x in status.read_text().splitlines() if x.startswith("State:"))
+            assert "Z" in state.split()[1], state
 
 
 def test_executor_errors():
