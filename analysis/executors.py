@@ -11,6 +11,7 @@ by a :class:`ChunkStore` when one is given, so an interrupted sweep resumes wher
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import multiprocessing
 import os
@@ -70,26 +71,35 @@ class ChunkStore:
     def _path(self, task: Task) -> Path:
         return self.directory / f"chunk-{task.key()}.pkl"
 
+    #: A chunk file: this tag, the SHA-256 of the pickle, then the pickle.
+    MAGIC = b"fg-refine chunk 1\n"
+
     def load(self, task: Task) -> pd.DataFrame | None:
-        """The stored result of ``task``, or None when there is none or it is damaged (a
-        damaged chunk is removed, and the task is computed again)."""
+        """The stored result of ``task``, or None when there is none or it is damaged (its
+        checksum does not match, or it does not unpickle to a table): a damaged chunk is
+        removed and the task is computed again."""
         path = self._path(task)
         if not path.is_file():
             return None
-        try:
-            with open(path, "rb") as fh:
-                result = pickle.load(fh)
-        except Exception:  # truncated, empty or foreign bytes: whatever unpickling raises
-            result = None
+        raw = path.read_bytes()
+        head, digest = len(self.MAGIC), len(self.MAGIC) + 32
+        result = None
+        if raw[:head] == self.MAGIC and hashlib.sha256(raw[digest:]).digest() == raw[head:digest]:
+            try:
+                result = pickle.loads(raw[digest:])
+            except Exception:  # written by another version: whatever unpickling raises
+                result = None
         if not isinstance(result, pd.DataFrame):
             path.unlink(missing_ok=True)
             return None
         return result
 
     def save(self, task: Task, result: pd.DataFrame) -> None:
+        payload = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
+
         def write(tmp: str) -> None:
             with open(tmp, "wb") as fh:
-                pickle.dump(result, fh, protocol=pickle.HIGHEST_PROTOCOL)
+                fh.write(self.MAGIC + hashlib.sha256(payload).digest() + payload)
                 fh.flush()
                 os.fsync(fh.fileno())
         atomic_write(self._path(task), write)

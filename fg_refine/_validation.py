@@ -26,6 +26,10 @@ MIN_VARIANCE_M2 = 1e-14
 MAX_VARIANCE_M2 = 1e16
 MIN_RANGE_SIGMA_M = 1e-6
 MAX_TIME_S = 1e12
+#: The largest ratio of a covariance's largest to smallest variance: standard deviations a
+#: million times apart (beyond it the matrix is singular in double precision for all practical
+#: purposes, and its inverse meaningless).
+MAX_CONDITION = 1e12
 
 
 def _short(value: Any) -> str:
@@ -63,6 +67,9 @@ def covariance3(name: str, value: Any) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise FgRefineError(f"{name} must be finite, got {_short(arr)}")
     scale = float(np.max(np.abs(arr)))
+    if scale > MAX_VARIANCE_M2:
+        raise FgRefineError(f"{name} must have variances of at most {MAX_VARIANCE_M2:g} m^2, "
+                            f"got {_short(arr)}")
     asym = float(np.max(np.abs(arr - arr.T)))
     if asym > SYMMETRY_RTOL * max(scale, 1e-300):
         raise FgRefineError(
@@ -75,6 +82,9 @@ def covariance3(name: str, value: Any) -> np.ndarray:
     if eig[0] < MIN_VARIANCE_M2 or eig[-1] > MAX_VARIANCE_M2:
         raise FgRefineError(f"{name} must have variances in [{MIN_VARIANCE_M2:g}, "
                             f"{MAX_VARIANCE_M2:g}] m^2, got eigenvalues {_short(eig)}")
+    if eig[-1] > MAX_CONDITION * eig[0]:
+        raise FgRefineError(f"{name} is too ill-conditioned: its variances (eigenvalues "
+                            f"{_short(eig)}) may be at most {MAX_CONDITION:g} apart")
     arr.flags.writeable = False
     return arr
 

@@ -146,9 +146,10 @@ def _chol_solve(chol, rhs: np.ndarray) -> np.ndarray:
 
 
 def inverse3(h: np.ndarray, damping: float) -> np.ndarray:
-    """(h + damping I)^-1 = L^-T L^-1 per row, symmetric by construction; numpy's inverse (then
-    its pseudo-inverse) where h is not numerically positive definite, so a finite h always gives
-    a finite answer."""
+    """(h + damping I)^-1 = L^-T L^-1 per row, symmetric by construction; where h is not
+    numerically positive definite, numpy's inverse (then its pseudo-inverse), and where even
+    that is not positive definite the eigenvalue inverse of :func:`_eigen_inverse`, so a finite
+    h always gives a finite, symmetric positive-definite answer."""
     ok, (l00, l10, l11, l20, l21, l22) = cholesky3(h, damping)
     m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
     m10 = -l10 * m00 / l11
@@ -168,8 +169,28 @@ def inverse3(h: np.ndarray, damping: float) -> np.ndarray:
             fallback = np.linalg.inv(mat)
         except np.linalg.LinAlgError:
             fallback = np.linalg.pinv(mat)
-        cov[bad] = 0.5 * (fallback + np.swapaxes(fallback, 1, 2))
+        fallback = 0.5 * (fallback + np.swapaxes(fallback, 1, 2))
+        indefinite = ~(np.linalg.eigvalsh(fallback)[:, 0] > 0.0)
+        if indefinite.any():
+            fallback[indefinite] = _eigen_inverse(mat[indefinite])
+        cov[bad] = fallback
     return cov
+
+
+#: The least information (m^-2) a direction is given when a normal matrix is not numerically
+#: positive definite: a variance of at most 1e16 m^2 (the largest a covariance may have).
+MIN_INFORMATION = 1e-16
+
+
+def _eigen_inverse(mat: np.ndarray) -> np.ndarray:
+    """V diag(1 / max(|lambda|, MIN_INFORMATION)) V^T per row: rounding's negative or zero
+    eigenvalues of a Gauss-Newton normal matrix (positive semi-definite in exact arithmetic)
+    become directions of very little information, and the result is positive definite."""
+    mat = 0.5 * (mat + np.swapaxes(mat, -1, -2))
+    vals, vecs = np.linalg.eigh(mat)
+    vals = np.maximum(np.abs(vals), MIN_INFORMATION)
+    inv = np.einsum("...ik,...k,...jk->...ij", vecs, 1.0 / vals, vecs)
+    return 0.5 * (inv + np.swapaxes(inv, -1, -2))
 
 
 class _Iterates:

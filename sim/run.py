@@ -140,7 +140,7 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
     the box, at most N - 1; the all-pairs matrix of small swarms counted too)."""
     w, r = scenario.world, scenario.links.radius_m
     n = w.n_uavs
-    share = min(1.0, 4.0 / 3.0 * math.pi * r**3 / w.box_m**3)
+    share = 1.0 if r >= w.box_m else min(1.0, 4.0 / 3.0 * math.pi * (r / w.box_m) ** 3)
     heard = max(1.0, min(n - 1.0, share * n))
     uav_epochs = float(runs) * w.epochs * n
     per_epoch = float(runs) * n * (3.0 * heard * BYTES_PER_MESSAGE + (n * 24.0 if n <= 200 else 0))
