@@ -15,7 +15,14 @@ import fg_refine as fr
 
 from .adversary import make_attack
 from .scenario import Scenario
-from .world import DENSE_DISCOVERY_MAX, RunDraws, links_within, range_sigma, reflect
+from .world import (
+    DENSE_DISCOVERY_MAX,
+    RunDraws,
+    links_within,
+    measured_ranges,
+    range_sigma,
+    reflect,
+)
 
 __all__ = ["SimWorld", "Epoch", "Messages", "cov_diag"]
 
@@ -186,8 +193,31 @@ class SimWorld:
             sig = range_sigma(dist, self.scenario)
             noise = np.concatenate([d.rng["ranging"].normal(0.0, 1.0, per_run[r])
                                     for r, d in enumerate(self.draws)])
-            return run_of, i, j, dist, sig, np.maximum(dist + noise * sig, 0.0)
+            return run_of, i, j, dist, sig, self._measure(dist, sig, noise, run_of, i, j,
+                                                           per_run)
         return run_of, i, j, dist, np.tile(w_sigma, self.r_count), np.tile(w_range, self.r_count)
+
+    def _measure(self, dist, sig, noise, run_of, i, j, per_run) -> np.ndarray:
+        """The measured ranges: published d + sigma n clipped at 0, or with the scenario's link
+        errors (sim.world.measured_ranges)."""
+        rg = self.scenario.ranging
+        if not (rg.bias_sigma_m or rg.scale_sigma or rg.nlos_probability):
+            return np.maximum(dist + noise * sig, 0.0)
+        nlos_u = nlos_excess = None
+        if rg.nlos_probability > 0.0:
+            nlos_u = np.concatenate([d.rng["nlos"].random(per_run[r])
+                                     for r, d in enumerate(self.draws)])
+            nlos_excess = np.concatenate([d.rng["nlos"].exponential(rg.nlos_mean_m, per_run[r])
+                                          for r, d in enumerate(self.draws)])
+        keys = np.array([d.link_key for d in self.draws], dtype=np.uint64)
+        out = np.empty(dist.shape)
+        for r in range(self.r_count):  # each run's links have their own errors
+            sel = run_of == r
+            out[sel] = measured_ranges(dist[sel], sig[sel], noise[sel], self.scenario,
+                                       int(keys[r]), i[sel], j[sel],
+                                       None if nlos_u is None else nlos_u[sel],
+                                       None if nlos_excess is None else nlos_excess[sel])
+        return out
 
     def _attack(self, t: int, run_of, j, noisy):
         """The attackers' broadcasts (positions, covariances or None, which runs report one)

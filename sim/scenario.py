@@ -114,6 +114,13 @@ class Fixes:
     ``velocity_sigma_mps`` > 0 adds an onboard velocity sensor (not in the published setup):
     every epoch each UAV measures its true velocity + N(0, velocity_sigma_mps^2) per axis and
     reports that covariance; 0 (published) means no sensor.
+
+    ``correlation_s`` > 0 (not in the published setup, 0 = white as published) makes each
+    axis's fix error a first-order Gauss-Markov process with that time constant and the same
+    stationary sigma: z(t) = phi z(t-1) + sqrt(1 - phi^2) n(t), phi = exp(-dt / tau), error
+    = s z. The cold-start window is a separate such process, independent of the errors after it
+    (a receiver that has just acquired errs differently); the reported covariance stays what
+    the receiver claims (white).
     """
 
     scale_min_m: float = 0.8
@@ -126,6 +133,7 @@ class Fixes:
     cohort_size: int = 0
     cohort_epochs: int = 10
     velocity_sigma_mps: float = 0.0
+    correlation_s: float = 0.0
 
     def __post_init__(self) -> None:
         _num("fixes.scale_min_m", self.scale_min_m, low=0.0, low_open=True)
@@ -139,6 +147,7 @@ class Fixes:
         _num("fixes.cohort_size", self.cohort_size, low=0, integer=True)
         _num("fixes.cohort_epochs", self.cohort_epochs, low=0, integer=True)
         _num("fixes.velocity_sigma_mps", self.velocity_sigma_mps, low=0.0)
+        _num("fixes.correlation_s", self.correlation_s, low=0.0)
 
 
 @dataclass(frozen=True)
@@ -189,14 +198,33 @@ class Links:
 @dataclass(frozen=True)
 class Ranging:
     """Measured range d + N(0, sigma_d^2), sigma_d = sigma0_m + slope * d, drawn separately for
-    i->j and j->i; a negative draw is clipped to 0 m."""
+    i->j and j->i; a negative draw is clipped to 0 m (published). Real UWB links err in ways
+    the published model leaves out, each off by default (sim/world.py):
+
+    - ``bias_sigma_m``: a constant offset b_ij ~ N(0, bias_sigma_m^2) per ordered link, drawn
+      per run (clock and antenna-delay errors);
+    - ``scale_sigma``: range = (1 + s_ij) d with s_ij ~ N(0, scale_sigma^2) per ordered link
+      per run (clock-rate error);
+    - ``nlos_probability``, ``nlos_mean_m``: with that probability a range gets a positive
+      excess ~ Exp(nlos_mean_m) (a blocked direct path).
+
+    The sigma a range is reported with stays sigma_d: the receiver does not know these."""
 
     sigma0_m: float = 0.5
     slope: float = 0.02
+    bias_sigma_m: float = 0.0
+    scale_sigma: float = 0.0
+    nlos_probability: float = 0.0
+    nlos_mean_m: float = 0.0
 
     def __post_init__(self) -> None:
         _num("ranging.sigma0_m", self.sigma0_m, low=0.0, low_open=True)
-        _num("ranging.slope", self.slope, low=0.0)
+        for name in ("slope", "bias_sigma_m", "scale_sigma", "nlos_mean_m"):
+            _num(f"ranging.{name}", getattr(self, name), low=0.0)
+        _num("ranging.nlos_probability", self.nlos_probability, low=0.0, high=1.0)
+        _check((self.nlos_probability > 0.0) == (self.nlos_mean_m > 0.0), "ranging.nlos_mean_m",
+               self.nlos_mean_m, "> 0 exactly when ranging.nlos_probability is (an excess "
+               "needs a size, and a size without a probability does nothing)")
 
 
 @dataclass(frozen=True)

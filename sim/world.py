@@ -9,16 +9,18 @@ as drawing epoch by epoch); draws per link are made each epoch, in a canonical l
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .scenario import Scenario
 
 __all__ = ["STREAMS", "streams", "reflect", "range_sigma", "RunDraws", "links_within",
-           "DENSE_DISCOVERY_MAX"]
+           "DENSE_DISCOVERY_MAX", "gauss_markov", "link_normals", "measured_ranges"]
 
 #: Names of the independent random streams of one run, in spawn order.
 STREAMS = ("motion", "scales", "fix_noise", "loss", "ranging", "adversary_choice",
-           "adversary_noise", "initial", "cohort", "links", "velocity")
+           "adversary_noise", "initial", "cohort", "links", "velocity", "link_errors", "nlos")
 
 #: Up to this many UAVs, neighbour discovery uses the all-pairs distance matrix; above it a
 #: k-d tree (scipy.spatial.cKDTree), whose cost grows with N log N instead of N^2.
@@ -76,10 +78,15 @@ class RunDraws:
             self.cohort[rng["cohort"].choice(n, size=k, replace=False)] = True
         self.initial = self.truth0 + rng["initial"].normal(0.0, 1.0, (n, 3)) * self.scale[:, None]
         self.fix_noise = rng["fix_noise"].normal(0.0, 1.0, (t, n, 3))
+        if fx.correlation_s > 0.0:
+            self.fix_noise = gauss_markov(self.fix_noise, math.exp(-w.dt_s / fx.correlation_s),
+                                          restart=fx.cold_epochs)
         self.loss_u = rng["loss"].random((t, n))
         #: (T, N, 3) standard normals of the velocity sensor, or None without one
         self.velocity_noise = rng["velocity"].normal(0.0, 1.0, (t, n, 3)) \
             if fx.velocity_sigma_mps > 0 else None
+        #: the key of this run's per-link offsets and scale errors (link_normals)
+        self.link_key = int(rng["link_errors"].integers(0, 2**63))
 
 
 def links_within(position: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -100,3 +107,57 @@ def links_within(position: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.
     j = np.concatenate([pairs[:, 1], pairs[:, 0]])
     order = np.lexsort((j, i))
     return i[order].astype(np.int64), j[order].astype(np.int64)
+
+
+def gauss_markov(white: np.ndarray, phi: float, restart: int = 0) -> np.ndarray:
+    """First-order Gauss-Markov processes along axis 0 from standard normals ``white`` (T, ...):
+    z(0) = n(0), z(t) = phi z(t-1) + sqrt(1 - phi^2) n(t), so every z(t) is N(0, 1) and
+    corr(z(t), z(t+k)) = phi^k. At t = ``restart`` (> 0) a new process starts, independent of
+    the one before."""
+    z = np.array(white, dtype=float)
+    gain = math.sqrt(1.0 - phi * phi)
+    for t in range(1, z.shape[0]):
+        if t != restart:
+            z[t] = phi * z[t - 1] + gain * white[t]
+    return z
+
+
+_MIX = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9),
+        np.uint64(0x94D049BB133111EB))
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """The splitmix64 finaliser (uint64, wrapping): a well-mixed hash of each element."""
+    with np.errstate(over="ignore"):
+        x = x + _MIX[0]
+        x = (x ^ (x >> np.uint64(30))) * _MIX[1]
+        x = (x ^ (x >> np.uint64(27))) * _MIX[2]
+    return x ^ (x >> np.uint64(31))
+
+
+def link_normals(key: int, i: np.ndarray, j: np.ndarray, salt: int) -> np.ndarray:
+    """A standard normal per ordered link (i, j) of one run, the same every epoch and whatever
+    other links exist: Box-Muller on two hashes of (key, salt, i, j). O(links), so a swarm of
+    N UAVs never needs an N x N table."""
+    base = _splitmix64(np.full(1, key, dtype=np.uint64) ^ np.uint64(salt))[0]
+    pair = (np.asarray(i, dtype=np.uint64) << np.uint64(32)) | np.asarray(j, dtype=np.uint64)
+    h1 = _splitmix64(pair ^ base)
+    h2 = _splitmix64(h1 ^ _MIX[0])
+    u1 = ((h1 >> np.uint64(11)).astype(float) + 0.5) * 2.0**-53
+    u2 = (h2 >> np.uint64(11)).astype(float) * 2.0**-53
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * math.pi * u2)
+
+
+def measured_ranges(dist, sigma, noise, scenario: Scenario, key: int, i, j, nlos_u=None,
+                    nlos_excess=None) -> np.ndarray:
+    """The ranges a UWB link reports (Ranging's docstring): (1 + s_ij) d + b_ij + sigma n,
+    plus an NLOS excess where ``nlos_u`` < nlos_probability, clipped at 0 m."""
+    rg = scenario.ranging
+    out = dist + noise * sigma
+    if rg.scale_sigma > 0.0:
+        out = out + rg.scale_sigma * link_normals(key, i, j, 1) * dist
+    if rg.bias_sigma_m > 0.0:
+        out = out + rg.bias_sigma_m * link_normals(key, i, j, 0)
+    if nlos_u is not None:
+        out = out + np.where(nlos_u < rg.nlos_probability, nlos_excess, 0.0)
+    return np.maximum(out, 0.0)

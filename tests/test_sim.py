@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -213,3 +215,69 @@ def test_kd_tree_discovery_equals_brute_force(n):
     np.testing.assert_array_equal(j, want_j)
     assert {(0, 1), (1, 0)} <= set(zip(i.tolist(), j.tolist(), strict=True))
     assert i.size > 2 * n  # about 2.3 neighbours each at this density: not an empty test
+
+
+def test_gauss_markov_has_the_stated_statistics():
+    from sim.world import gauss_markov
+
+    rng = np.random.default_rng(3)
+    phi = math.exp(-1.0 / 30.0)
+    z = gauss_markov(rng.normal(size=(60, 4000)), phi, restart=20)
+    np.testing.assert_allclose(z.var(axis=1), 1.0, atol=0.08)          # stationary N(0, 1)
+    for lag in (1, 5, 15):                                             # corr = phi^k
+        a, b = z[21:60 - lag], z[21 + lag:]
+        assert np.mean(a * b) == pytest.approx(phi**lag, abs=0.03)
+    assert abs(np.mean(z[19] * z[20])) < 0.05                          # a fresh process
+    np.testing.assert_array_equal(gauss_markov(z[:3], 0.0), z[:3])     # phi 0: white
+
+
+def _link_errors(ranging: dict, epochs: int = 12):
+    s = sim.Scenario.paper().with_(world={"epochs": epochs, "n_uavs": 40},
+                                   adversary={"fraction": 0.0},
+                                   ranging={"sigma0_m": 1e-6, "slope": 0.0, **ranging})
+    messages: list = []
+    sim.run(s, 5, messages=messages)
+    m = pd.DataFrame(messages)
+    return m.assign(excess=m.range_m - m.true_range_m,
+                    rel=m.range_m / m.true_range_m - 1.0)
+
+
+def test_range_errors_per_link_are_constant_and_have_their_sigma():
+    bias = _link_errors({"bias_sigma_m": 0.3})
+    per_link = bias.groupby(["uav", "neighbour"]).excess
+    assert per_link.std().fillna(0).max() < 1e-5        # one offset per link, every epoch
+    offsets = per_link.mean()
+    assert len(offsets) > 30 and offsets.std() == pytest.approx(0.3, rel=0.35)
+    both = offsets.unstack()                            # i -> j and j -> i differ
+    assert (both - both.T).abs().stack().max() > 0.01
+    scale = _link_errors({"scale_sigma": 0.02})
+    per_link = scale.groupby(["uav", "neighbour"]).rel
+    assert per_link.std().fillna(0).max() < 1e-5
+    assert per_link.mean().std() == pytest.approx(0.02, rel=0.35)
+
+
+def test_nlos_excess_has_its_probability_and_mean():
+    m = _link_errors({"nlos_probability": 0.2, "nlos_mean_m": 2.0}, epochs=30)
+    hit = m.excess > 1e-4
+    assert hit.mean() == pytest.approx(0.2, abs=0.03)
+    assert m.excess[hit].mean() == pytest.approx(2.0, rel=0.15)
+    with pytest.raises(sim.ScenarioError, match="nlos_mean_m"):
+        sim.Ranging(nlos_probability=0.1)
+    with pytest.raises(sim.ScenarioError, match="nlos_mean_m"):
+        sim.Ranging(nlos_mean_m=2.0)
+
+
+def test_correlated_fix_errors_in_the_run():
+    s = sim.Scenario.paper().with_(fixes={"correlation_s": 30.0, "loss_probability": 0.0},
+                                   world={"epochs": 30})
+    rows = sim.run(s, 2)
+    err = (rows.local_x - rows.truth_x).to_numpy().reshape(30, -1)
+    post = err[10:] / err[10:].std(axis=0)
+    lag1 = np.mean(post[:-1] * post[1:])
+    assert lag1 > 0.8                                   # phi = exp(-1/30) = 0.967
+    white = sim.run(sim.Scenario.paper().with_(fixes={"loss_probability": 0.0}), 2)
+    e = (white.local_x - white.truth_x).to_numpy().reshape(30, -1)[10:]
+    assert abs(np.mean((e[:-1] / e.std(0)) * (e[1:] / e.std(0)))) < 0.3
+    # the published model is untouched when the options are off
+    pd.testing.assert_frame_equal(white, sim.run(sim.Scenario.paper().with_(
+        fixes={"loss_probability": 0.0, "correlation_s": 0.0}), 2))
