@@ -14,14 +14,12 @@ from collections.abc import Sequence
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-import pandas as pd
-
 import sim
 from fg_refine import FgRefineError
 
 from . import experiments as ex
 from .executors import DEFAULT_CHUNK_RUNS, EXECUTORS, Runner
-from .io import OutputError, prepare_out_dir, save_figure, write_csv
+from .io import TABLE_FORMATS, OutputError, prepare_out_dir, read_table, save_figure, write_table
 from .progress import ProgressBar
 from .reproduce import paper_comparison, spread_table
 
@@ -106,6 +104,13 @@ def _output_options(p: argparse.ArgumentParser, quiet: str) -> None:
     p.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
                    help="figure format (default: png)")
     p.add_argument("--quiet", action="store_true", help=quiet)
+    _tables_option(p)
+
+
+def _tables_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tables", choices=TABLE_FORMATS, default="csv",
+                   help="table format: csv (default) or parquet (same columns and dtypes; "
+                   "needs pyarrow)")
 
 
 def _many() -> argparse.ArgumentParser:
@@ -203,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
                    help="where reproduction_spread.csv goes (default: results)")
     p.add_argument("--quiet", action="store_true", help="do not print the table")
+    _tables_option(p)
     p.set_defaults(handler=cmd_spread)
     return parser
 
@@ -243,7 +249,7 @@ def cmd_run(args, out: Path) -> list[Path]:
         raise UsageError(f"fg-refine run: --epoch must be in [0, {scenario.world.epochs}) for "
                          f"this scenario's {scenario.world.epochs} epochs, got {args.epoch}")
     rows = sim.run(scenario, args.seed, backend=args.backend)
-    written = [write_csv(rows, out / "epochs.csv")]
+    written = [write_table(rows, out / "epochs", args.tables)]
     fig = fg.snapshot_figure(rows, args.epoch)
     written.append(save_figure(fig, out / f"snapshot.{args.format}", args.format))
     return written
@@ -251,23 +257,23 @@ def cmd_run(args, out: Path) -> list[Path]:
 
 def _write_ensemble(args, out: Path, result: ex.EnsembleResult) -> list[Path]:
     fig = fg.ensemble_figure(result.epochs)
-    return [write_csv(result.epochs, out / "ensemble_epochs.csv"),
-            write_csv(result.runs, out / "ensemble_runs.csv"),
+    return [write_table(result.epochs, out / "ensemble_epochs", args.tables),
+            write_table(result.runs, out / "ensemble_runs", args.tables),
             save_figure(fig, out / f"ensemble.{args.format}", args.format)]
 
 
 def _write_cold(args, out: Path, result: ex.ColdStartResult) -> list[Path]:
     fig = fg.cold_start_figure(result.epochs, result.runs)
-    return [write_csv(result.summary, out / "cold_start_summary.csv"),
-            write_csv(result.epochs, out / "cold_start_epochs.csv"),
-            write_csv(result.runs, out / "cold_start_runs.csv"),
+    return [write_table(result.summary, out / "cold_start_summary", args.tables),
+            write_table(result.epochs, out / "cold_start_epochs", args.tables),
+            write_table(result.runs, out / "cold_start_runs", args.tables),
             save_figure(fig, out / f"cold_start.{args.format}", args.format)]
 
 
 def _write_sweep(args, out: Path, result: ex.SweepResult) -> list[Path]:
     fig = fg.sweep_figure(result.table)
-    return [write_csv(result.table, out / "malicious_sweep.csv"),
-            write_csv(result.runs, out / "malicious_runs.csv"),
+    return [write_table(result.table, out / "malicious_sweep", args.tables),
+            write_table(result.runs, out / "malicious_runs", args.tables),
             save_figure(fig, out / f"malicious_sweep.{args.format}", args.format)]
 
 
@@ -300,7 +306,7 @@ def cmd_malicious(args, out: Path) -> list[Path]:
 def cmd_reproduce(args, out: Path) -> list[Path]:
     scenario = _scenario(args, preset_default="paper")
     rows = sim.run(scenario, PAPER_SNAPSHOT_SEED, backend=args.backend)
-    written = [write_csv(rows, out / "epochs.csv"),
+    written = [write_table(rows, out / "epochs", args.tables),
                save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
                            args.format)]
     with _runner(args) as runner:
@@ -310,7 +316,7 @@ def cmd_reproduce(args, out: Path) -> list[Path]:
     written += _write_cold(args, out, cold)
     written += _write_sweep(args, out, sweep)
     comparison = paper_comparison(ens, cold, sweep)
-    written.append(write_csv(comparison, out / "paper_comparison.csv"))
+    written.append(write_table(comparison, out / "paper_comparison", args.tables))
     if not args.quiet:
         print(comparison.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     return written
@@ -331,13 +337,13 @@ def cmd_compare(args, out: Path) -> list[Path]:
     if not args.quiet:
         print(table.drop(columns="meaning").to_string(index=False,
                                                       float_format=lambda v: f"{v:.3f}"))
-    return [write_csv(table, out / "compare.csv")]
+    return [write_table(table, out / "compare", args.tables)]
 
 
 def _write_replay(args, out: Path, result) -> list[Path]:
     """The replay's tables, then its figures."""
-    written = [write_csv(result.rows, out / f"replay_{result.dataset}.csv"),
-               write_csv(result.summary, out / "replay_summary.csv")]
+    written = [write_table(result.rows, out / f"replay_{result.dataset}", args.tables),
+               write_table(result.summary, out / "replay_summary", args.tables)]
     for name, make in result.figures.items():
         written.append(save_figure(make(), out / f"{name}.{args.format}", args.format))
     if not args.quiet:
@@ -364,17 +370,16 @@ def cmd_replay_plaza(args, out: Path) -> list[Path]:
 def cmd_spread(args, out: Path) -> list[Path]:
     frames = []
     for d in args.dirs:
-        path = d / "paper_comparison.csv"
         try:
-            frames.append(pd.read_csv(path))
-        except (OSError, pd.errors.ParserError) as exc:
-            raise UsageError(f"fg-refine spread: cannot read {path}: {exc}") from None
+            frames.append(read_table(d / "paper_comparison"))
+        except OutputError as exc:
+            raise UsageError(f"fg-refine spread: {exc}") from None
     if len(frames) < 2:
         raise UsageError("fg-refine spread: give at least two reproduce output directories")
     table = spread_table(frames)
     if not args.quiet:
         print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
-    return [write_csv(table, out / "reproduction_spread.csv")]
+    return [write_table(table, out / "reproduction_spread", args.tables)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -9,7 +9,12 @@ from pathlib import Path
 
 import pandas as pd
 
-__all__ = ["OutputError", "prepare_out_dir", "atomic_write", "write_csv", "save_figure"]
+__all__ = ["OutputError", "prepare_out_dir", "atomic_write", "write_csv", "write_table",
+           "read_table", "TABLE_FORMATS", "save_figure"]
+
+#: How tables are written: CSV (full float precision) or Parquet (the same columns and dtypes,
+#: through pyarrow: the ``parquet`` extra).
+TABLE_FORMATS = ("csv", "parquet")
 
 
 class OutputError(OSError):
@@ -72,6 +77,42 @@ def _umask() -> int:
 def write_csv(frame: pd.DataFrame, path: str | Path) -> Path:
     """Write a table as CSV (no index), atomically. Floats keep full precision."""
     return atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False))
+
+
+def _parquet_engine() -> None:
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        raise OutputError('Parquet tables need pyarrow: pip install ".[parquet]"') from None
+
+
+def write_table(frame: pd.DataFrame, stem: str | Path, fmt: str = "csv") -> Path:
+    """Write ``frame`` as ``stem.csv`` or ``stem.parquet`` (TABLE_FORMATS), atomically."""
+    if fmt not in TABLE_FORMATS:
+        raise OutputError(f"table format must be one of {', '.join(TABLE_FORMATS)}, got {fmt!r}")
+    path = Path(f"{stem}.{fmt}")
+    if fmt == "csv":
+        return write_csv(frame, path)
+    _parquet_engine()
+    return atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
+
+
+def read_table(stem: str | Path) -> pd.DataFrame:
+    """Read ``stem.csv`` or ``stem.parquet`` (whichever exists; a path with its suffix works
+    too); OutputError when neither can be read."""
+    stem = Path(stem)
+    candidates = [stem] if stem.suffix in (".csv", ".parquet") else \
+        [stem.with_name(f"{stem.name}.{fmt}") for fmt in TABLE_FORMATS]
+    for path in candidates:
+        if path.is_file():
+            try:
+                if path.suffix == ".parquet":
+                    _parquet_engine()
+                    return pd.read_parquet(path)
+                return pd.read_csv(path)
+            except (OSError, ValueError) as exc:  # damaged, or not a table
+                raise OutputError(f"cannot read {path}: {exc}") from None
+    raise OutputError(f"cannot read {candidates[0]}: no such table (.csv or .parquet)")
 
 
 def save_figure(fig, path: str | Path, fmt: str = "png") -> Path:

@@ -223,3 +223,33 @@ def test_compare_writes_one_column_per_variant(tmp_path):
     assert 0 <= values.loc["cohort_cold_better_pct", "motion"] <= 100
     res = fg("compare", "--presets", "best", "--out", str(tmp_path))
     assert res.returncode == 2 and "unknown preset 'best'" in res.stderr
+
+
+def test_parquet_tables_have_the_csv_columns_and_dtypes(tmp_path):
+    """--tables parquet writes the same tables (columns, dtypes, values) that CSV does; spread
+    reads either."""
+    for fmt in ("csv", "parquet"):
+        res = fg("reproduce", "--runs", "2", "--seed", "3", "--out", str(tmp_path / fmt),
+                 "--quiet", "--tables", fmt)
+        assert res.returncode == 0, res.stderr
+    names = sorted(p.stem for p in (tmp_path / "csv").glob("*.csv"))
+    assert names == sorted(p.stem for p in (tmp_path / "parquet").glob("*.parquet"))
+    assert len(names) == 9
+    for name in names:
+        a = pd.read_csv(tmp_path / "csv" / f"{name}.csv")
+        b = pd.read_parquet(tmp_path / "parquet" / f"{name}.parquet")
+        assert list(a.columns) == list(b.columns)
+        # CSV reads an empty string as NaN (the mode of a UAV without a node) and an all-empty
+        # column as float: compare as the CSV types, with its empty strings back
+        for c in a.columns:
+            if pd.api.types.is_string_dtype(a[c]) or a[c].dtype == object:
+                a[c] = a[c].fillna("")
+        pd.testing.assert_frame_equal(a, b.astype(a.dtypes.to_dict()), check_exact=False,
+                                      rtol=1e-15)
+    rows = pd.read_parquet(tmp_path / "parquet" / "epochs.parquet")
+    assert rows["honest"].dtype == bool and rows["epoch"].dtype == np.int64
+    res = fg("spread", str(tmp_path / "csv"), str(tmp_path / "parquet"), "--out",
+             str(tmp_path / "s"), "--quiet", "--tables", "parquet")
+    assert res.returncode == 0, res.stderr
+    spread = pd.read_parquet(tmp_path / "s" / "reproduction_spread.parquet")
+    assert (spread["sd"].fillna(0) < 1e-9).all()  # the same seed twice: no spread
