@@ -68,8 +68,58 @@ def _num(key: str, value: Any, low: float | None = None, high: float | None = No
                f"at most {MAX_SCENARIO_VALUE:g} in magnitude")
 
 
-@dataclass(frozen=True)
-class World:
+class _Section:
+    """A scenario section (a frozen dataclass, made so by subclassing): after construction each
+    numeric field is checked against its bounds in ``_LIMITS[section]``, the section being the
+    class name in lower case, and ``_more`` adds the section's other checks."""
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        dataclass(frozen=True)(cls)
+
+    def __post_init__(self) -> None:
+        section = type(self).__name__.lower()
+        for name, limits in _LIMITS[section].items():
+            _num(f"{section}.{name}", getattr(self, name), **limits)
+        self._more()
+
+    def _more(self) -> None:
+        """Checks beyond the bounds of single fields (none by default)."""
+
+
+_COUNT = {"low": 1, "integer": True}
+_COUNT0 = {"low": 0, "integer": True}
+_POSITIVE = {"low": 0.0, "low_open": True}
+_NONNEG = {"low": 0.0}
+_UNIT = {"low": 0.0, "high": 1.0}
+
+#: The value that turns an optional sensor model off (not in the published setup).
+OFF = 0.0
+
+#: Each section's numeric fields and their bounds (the keywords of ``_num``).
+_LIMITS: dict[str, dict[str, dict[str, Any]]] = {
+    "world": {"n_uavs": _COUNT, "epochs": _COUNT, "box_m": _POSITIVE, "dt_s": _POSITIVE},
+    "motion": {"init_speed_sigma_mps": _NONNEG, "init_speed_clip_mps": _NONNEG,
+               "accel_sigma_mps": _NONNEG, "speed_clip_mps": _NONNEG},
+    "fixes": {"scale_min_m": _POSITIVE, "scale_max_m": _POSITIVE, "vertical_factor": _POSITIVE,
+              "cold_epochs": _COUNT0, "cold_factor": _POSITIVE, "loss_probability": _UNIT,
+              "cohort_size": _COUNT0, "cohort_epochs": _COUNT0, "velocity_sigma_mps": _NONNEG,
+              "correlation_s": _NONNEG},
+    "links": {"radius_m": _POSITIVE, "max_neighbours": _COUNT, "min_quality": _UNIT,
+              "max_age_s": {**_POSITIVE, "allow_inf": True}, "rssi_1m_dbm": {},
+              "path_loss_exponent": _POSITIVE, "shadowing_db": _NONNEG, "sensitivity_dbm": {},
+              "rssi_floor_dbm": {}, "rssi_ceiling_dbm": {}, "alpha": _UNIT,
+              "prr_window": _COUNT},
+    "ranging": {"sigma0_m": _POSITIVE, "slope": _NONNEG, "bias_sigma_m": _NONNEG,
+                "scale_sigma": _NONNEG, "nlos_probability": _UNIT, "nlos_mean_m": _NONNEG},
+    "adversary": {"fraction": _UNIT, "spoof_box_m": _NONNEG, "claimed_sigma_m": _POSITIVE,
+                  "range_bias_m": _NONNEG, "collusion_offset_m": _NONNEG,
+                  "drift_m_per_epoch": _NONNEG, "on_epochs": _COUNT, "off_epochs": _COUNT0,
+                  "report_sigma_m": _POSITIVE},
+}
+
+
+class World(_Section):
     """n_uavs UAVs in the cube [0, box_m]^3 for ``epochs`` epochs of ``dt_s`` seconds."""
 
     n_uavs: int = 10
@@ -77,15 +127,8 @@ class World:
     epochs: int = 30
     dt_s: float = 1.0
 
-    def __post_init__(self) -> None:
-        for name in ("n_uavs", "epochs"):
-            _num(f"world.{name}", getattr(self, name), low=1, integer=True)
-        for name in ("box_m", "dt_s"):
-            _num(f"world.{name}", getattr(self, name), low=0.0, low_open=True)
 
-
-@dataclass(frozen=True)
-class Motion:
+class Motion(_Section):
     """Bounded random walk: v0 ~ N(0, init_speed_sigma^2) clipped to +-init_speed_clip; each
     epoch v += N(0, accel_sigma^2), v clipped to +-speed_clip, p += v dt, reflect at the walls."""
 
@@ -94,14 +137,8 @@ class Motion:
     accel_sigma_mps: float = 0.2
     speed_clip_mps: float = 3.0
 
-    def __post_init__(self) -> None:
-        for name in ("init_speed_sigma_mps", "init_speed_clip_mps", "accel_sigma_mps",
-                     "speed_clip_mps"):
-            _num(f"motion.{name}", getattr(self, name), low=0.0)
 
-
-@dataclass(frozen=True)
-class Fixes:
+class Fixes(_Section):
     """Local fixes: truth + N(0, diag(s^2, s^2, (vertical_factor s)^2)), s ~ U(scale_min,
     scale_max) per UAV and run, reported with exactly that covariance.
 
@@ -123,6 +160,11 @@ class Fixes:
     the receiver claims (white).
     """
 
+    def _more(self) -> None:
+        _num("fixes.scale_max_m", self.scale_max_m, low=self.scale_min_m)
+        _check(isinstance(self.cold_low_confidence, bool), "fixes.cold_low_confidence",
+               self.cold_low_confidence, "true or false")
+
     scale_min_m: float = 0.8
     scale_max_m: float = 4.0
     vertical_factor: float = 1.5
@@ -132,26 +174,11 @@ class Fixes:
     loss_probability: float = 0.05
     cohort_size: int = 0
     cohort_epochs: int = 10
-    velocity_sigma_mps: float = 0.0
-    correlation_s: float = 0.0
-
-    def __post_init__(self) -> None:
-        _num("fixes.scale_min_m", self.scale_min_m, low=0.0, low_open=True)
-        _num("fixes.scale_max_m", self.scale_max_m, low=self.scale_min_m)
-        _num("fixes.vertical_factor", self.vertical_factor, low=0.0, low_open=True)
-        _num("fixes.cold_epochs", self.cold_epochs, low=0, integer=True)
-        _num("fixes.cold_factor", self.cold_factor, low=0.0, low_open=True)
-        _check(isinstance(self.cold_low_confidence, bool), "fixes.cold_low_confidence",
-               self.cold_low_confidence, "true or false")
-        _num("fixes.loss_probability", self.loss_probability, low=0.0, high=1.0)
-        _num("fixes.cohort_size", self.cohort_size, low=0, integer=True)
-        _num("fixes.cohort_epochs", self.cohort_epochs, low=0, integer=True)
-        _num("fixes.velocity_sigma_mps", self.velocity_sigma_mps, low=0.0)
-        _num("fixes.correlation_s", self.correlation_s, low=0.0)
+    velocity_sigma_mps: float = OFF
+    correlation_s: float = OFF
 
 
-@dataclass(frozen=True)
-class Links:
+class Links(_Section):
     """Neighbour discovery and link quality.
 
     Every other UAV within ``radius_m`` (true distance) is heard. ``model = "linear"`` (published):
@@ -162,6 +189,11 @@ class Links:
     prr_window epochs. The node keeps the best ``max_neighbours`` with q >= min_quality and drops
     messages older than max_age_s.
     """
+
+    def _more(self) -> None:
+        _check(self.model in ("linear", "rssi"), "links.model", self.model, '"linear" or "rssi"')
+        _check(self.rssi_ceiling_dbm > self.rssi_floor_dbm, "links.rssi_ceiling_dbm",
+               self.rssi_ceiling_dbm, f"> links.rssi_floor_dbm ({self.rssi_floor_dbm})")
 
     radius_m: float = 20.0
     model: str = "linear"
@@ -177,26 +209,8 @@ class Links:
     alpha: float = 0.5
     prr_window: int = 10
 
-    def __post_init__(self) -> None:
-        _num("links.radius_m", self.radius_m, low=0.0, low_open=True)
-        _check(self.model in ("linear", "rssi"), "links.model", self.model, '"linear" or "rssi"')
-        _num("links.max_neighbours", self.max_neighbours, low=1, integer=True)
-        _num("links.min_quality", self.min_quality, low=0.0, high=1.0)
-        _num("links.max_age_s", self.max_age_s, low=0.0, low_open=True, allow_inf=True)
-        _num("links.rssi_1m_dbm", self.rssi_1m_dbm)
-        _num("links.path_loss_exponent", self.path_loss_exponent, low=0.0, low_open=True)
-        _num("links.shadowing_db", self.shadowing_db, low=0.0)
-        _num("links.sensitivity_dbm", self.sensitivity_dbm)
-        _num("links.rssi_floor_dbm", self.rssi_floor_dbm)
-        _num("links.rssi_ceiling_dbm", self.rssi_ceiling_dbm)
-        _check(self.rssi_ceiling_dbm > self.rssi_floor_dbm, "links.rssi_ceiling_dbm",
-               self.rssi_ceiling_dbm, f"> links.rssi_floor_dbm ({self.rssi_floor_dbm})")
-        _num("links.alpha", self.alpha, low=0.0, high=1.0)
-        _num("links.prr_window", self.prr_window, low=1, integer=True)
 
-
-@dataclass(frozen=True)
-class Ranging:
+class Ranging(_Section):
     """Measured range d + N(0, sigma_d^2), sigma_d = sigma0_m + slope * d, drawn separately for
     i->j and j->i; a negative draw is clipped to 0 m (published). Real UWB links err in ways
     the published model leaves out, each off by default (sim/world.py):
@@ -210,29 +224,28 @@ class Ranging:
 
     The sigma a range is reported with stays sigma_d: the receiver does not know these."""
 
-    sigma0_m: float = 0.5
-    slope: float = 0.02
-    bias_sigma_m: float = 0.0
-    scale_sigma: float = 0.0
-    nlos_probability: float = 0.0
-    nlos_mean_m: float = 0.0
-
-    def __post_init__(self) -> None:
-        _num("ranging.sigma0_m", self.sigma0_m, low=0.0, low_open=True)
-        for name in ("slope", "bias_sigma_m", "scale_sigma", "nlos_mean_m"):
-            _num(f"ranging.{name}", getattr(self, name), low=0.0)
-        _num("ranging.nlos_probability", self.nlos_probability, low=0.0, high=1.0)
+    def _more(self) -> None:
         _check((self.nlos_probability > 0.0) == (self.nlos_mean_m > 0.0), "ranging.nlos_mean_m",
                self.nlos_mean_m, "> 0 exactly when ranging.nlos_probability is (an excess "
                "needs a size, and a size without a probability does nothing)")
 
+    sigma0_m: float = 0.5
+    slope: float = 0.02
+    bias_sigma_m: float = OFF
+    scale_sigma: float = OFF
+    nlos_probability: float = OFF
+    nlos_mean_m: float = OFF
 
-@dataclass(frozen=True)
-class Adversary:
+
+class Adversary(_Section):
     """round(fraction * n_uavs) malicious UAVs, chosen uniformly per run, running ``attack``
     (one of ATTACKS; each model and the parameters it reads are documented in sim/adversary.py).
     ``spoofing`` (published): each epoch each broadcasts truth + U(-spoof_box_m, spoof_box_m) per
     axis (a fresh draw) and no covariance."""
+
+    def _more(self) -> None:
+        _check(self.attack in ATTACKS, "adversary.attack", self.attack,
+               "one of " + ", ".join(ATTACKS))
 
     fraction: float = 0.2
     attack: str = "spoofing"
@@ -244,19 +257,6 @@ class Adversary:
     on_epochs: int = 5
     off_epochs: int = 5
     report_sigma_m: float = 1.0
-
-    def __post_init__(self) -> None:
-        _num("adversary.fraction", self.fraction, low=0.0, high=1.0)
-        _check(self.attack in ATTACKS, "adversary.attack", self.attack,
-               "one of " + ", ".join(ATTACKS))
-        _num("adversary.spoof_box_m", self.spoof_box_m, low=0.0)
-        _num("adversary.claimed_sigma_m", self.claimed_sigma_m, low=0.0, low_open=True)
-        _num("adversary.range_bias_m", self.range_bias_m, low=0.0)
-        _num("adversary.collusion_offset_m", self.collusion_offset_m, low=0.0)
-        _num("adversary.drift_m_per_epoch", self.drift_m_per_epoch, low=0.0)
-        _num("adversary.on_epochs", self.on_epochs, low=1, integer=True)
-        _num("adversary.off_epochs", self.off_epochs, low=0, integer=True)
-        _num("adversary.report_sigma_m", self.report_sigma_m, low=0.0, low_open=True)
 
 
 #: Node options that a scenario sets in [links] (and the epoch length, from [world]).
