@@ -139,7 +139,7 @@ def replay_plaza_all(data: rd.PlazaData, methods: Sequence[str] = tuple(rd.PLAZA
     return pd.concat(frames, ignore_index=True)
 
 
-def plaza_summary(rows: pd.DataFrame, trial: str = "plaza1") -> pd.DataFrame:
+def plaza_summary(rows: pd.DataFrame, trial: str = "plaza") -> pd.DataFrame:
     """SUMMARY_COLUMNS rows of ``replay_plaza_all`` rows (local = dead reckoning)."""
     out = []
     for preset, g in rows.groupby("preset", sort=False):
@@ -270,5 +270,5 @@ def plaza_replay(data: str | Path, methods: Sequence[str] | None = None) -> Repl
                                 f"{', '.join(rd.PLAZA_METHODS)}")
     loaded = rd.load_plaza(data)
     rows = replay_plaza_all(loaded, methods)
-    return ReplayResult("plaza", rows, plaza_summary(rows),
+    return ReplayResult("plaza", rows, plaza_summary(rows, loaded.name),
                         {"replay_plaza": lambda: plaza_figure(rows, loaded.beacons)})

@@ -37,6 +37,7 @@ from .links import (
 from .motion import fuse_with_prediction
 from .multilat import multilaterate
 from .node import MODES, Candidates, NodeStep, SwarmNodes, SwarmStep, UavNode
+from .planar import PlanarConfig, PlanarEstimate, PlanarNode
 from .refine import refine_uav
 from .trust import TrustTracker, TrustUpdate
 from .types import Neighbour, NeighbourId, Prior, RefinedState, Velocity
@@ -55,6 +56,9 @@ __all__ = [
     "NeighbourId",
     "NodeConfig",
     "NodeStep",
+    "PlanarConfig",
+    "PlanarEstimate",
+    "PlanarNode",
     "Prior",
     "PrrWindow",
     "RandomWalk",

@@ -132,3 +132,10 @@ def boolean(name: str, value: Any) -> bool:
 def time_s(name: str, value: Any) -> float:
     """A time in seconds, finite and within MAX_TIME_S of 0."""
     return real(name, value, low=-MAX_TIME_S, high=MAX_TIME_S)
+
+
+def instance(name: str, value: Any, kind: type) -> Any:
+    """``value`` if it is a ``kind``, else an error naming the type expected."""
+    if not isinstance(value, kind):
+        raise FgRefineError(f"{name} must be a {kind.__name__}, got {value!r}")
+    return value

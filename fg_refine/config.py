@@ -382,10 +382,8 @@ class NodeConfig(_Validated):
     neighbour_speed_mps: float = 10.0
 
     def __post_init__(self) -> None:
-        for name, kind in (("refine", RefineConfig), ("trust", TrustConfig)):
-            if not isinstance(getattr(self, name), kind):
-                raise FgRefineError(f"NodeConfig.{name} must be a {kind.__name__}, got "
-                                    f"{getattr(self, name)!r}")
+        v.instance("NodeConfig.refine", self.refine, RefineConfig)
+        v.instance("NodeConfig.trust", self.trust, TrustConfig)
         if not isinstance(self.motion, Static | RandomWalk | ConstantVelocity):
             raise FgRefineError("NodeConfig.motion must be Static(), RandomWalk() or "
                                 f"ConstantVelocity(), got {self.motion!r}")

@@ -239,7 +239,8 @@ class PlazaData:
     """Plaza 1: gt (K, 4) t, x, y, heading; dr (M, 3) t, distance (m), heading change (rad);
     drp (K, 4) the dead-reckoned path t, x, y, heading;
     td (R, 4) t, sender, beacon, range (m), in time order; beacons {id: (x, y)} (m);
-    td_reordered: how many times the file's TD stepped back in time (the loader sorts it)."""
+    td_reordered: how many times the file's TD stepped back in time (the loader sorts it);
+    name: the recording's name (its file's stem, e.g. plaza1)."""
 
     gt: np.ndarray
     dr: np.ndarray
@@ -248,6 +249,7 @@ class PlazaData:
     beacons: dict[int, tuple[float, float]]
     source: str
     td_reordered: int = 0
+    name: str = "plaza"
 
 
 def _plaza_array(path, mat, key: str, width: int, min_rows: int = 1) -> np.ndarray:
@@ -267,7 +269,7 @@ def _plaza_array(path, mat, key: str, width: int, min_rows: int = 1) -> np.ndarr
 
 
 def _plaza_txt(path: Path, width: int) -> np.ndarray:
-    """A whitespace-separated table of ``width`` numbers per row (Plaza1_DR.txt, _TD.txt)."""
+    """A whitespace-separated table of ``width`` numbers per row (<name>_DR.txt, _TD.txt)."""
     rows = []
     with open(path, encoding="ascii", errors="replace") as fh:
         for k, line in enumerate(fh, start=1):
@@ -321,18 +323,29 @@ def _check_plaza(path, gt, dr, drp, td, tl, dr_src, td_src) -> None:
              f"lies outside the truth and dead-reckoning times [{lo + 1:.3f}, {hi - 1:.3f}] s")
 
 
-def load_plaza(path) -> PlazaData:
-    """Read Plaza 1: ``Plaza1_.mat`` (MATLAB v5: GT, DR, DRp, TD, TL), or a folder holding it,
-    in which case ``Plaza1_DR.txt`` and ``Plaza1_TD.txt``, when present, supply DR and TD (the
-    .mat still supplies the truth, the beacons and the dead-reckoned path). Every table is
-    checked row by row (finite, times increasing, ranges in [0, MAX_UWB_RANGE_M], beacon ids
-    integers of TL, ranges within the truth's time span); an error names the file and row."""
-    path = Path(path)
-    folder = path if path.is_dir() else None
-    if folder is not None:
-        path = folder / "Plaza1_.mat"
+def _plaza_file(path: Path) -> tuple[Path, Path | None]:
+    """(the .mat, the folder whose .txt tables to read, or None) of a Plaza path: a .mat file,
+    or a folder holding exactly one."""
+    if path.is_dir():
+        mats = sorted(path.glob("*.mat"))
+        if len(mats) != 1:
+            raise RealDataError(f"{path}: expected one Plaza .mat file in the folder, found "
+                                f"{len(mats)}")
+        return mats[0], path
     if not path.is_file():
-        raise RealDataError(f"{path}: no such file (expected Plaza1_.mat)")
+        raise RealDataError(f"{path}: no such file (expected a Plaza .mat, e.g. Plaza1_.mat)")
+    return path, None
+
+
+def load_plaza(path) -> PlazaData:
+    """Read a Plaza-format recording: ``<name>_.mat`` (MATLAB v5: GT, DR, DRp, TD, TL), or a
+    folder holding one, in which case ``<name>_DR.txt`` and ``<name>_TD.txt`` beside it, when
+    present, supply DR and TD (the .mat still supplies the truth, the beacons and the
+    dead-reckoned path). The recording is named after its file (``Plaza1_.mat``: plaza1).
+    Every table is checked row by row (finite, times increasing, ranges in [0,
+    MAX_UWB_RANGE_M], beacon ids integers of TL, ranges within the truth's time span); an error
+    names the file and row."""
+    path, folder = _plaza_file(Path(path))
     mat = _read_mat(path)
     gt = _plaza_array(path, mat, "GT", 4, min_rows=2)
     dr = _plaza_array(path, mat, "DR", 3)
@@ -341,11 +354,11 @@ def load_plaza(path) -> PlazaData:
     tl = _plaza_array(path, mat, "TL", 3)
     dr_src = td_src = path
     if folder is not None:
-        if (folder / "Plaza1_DR.txt").is_file():
-            dr_src = folder / "Plaza1_DR.txt"
+        if path.with_name(f"{path.stem}DR.txt").is_file():
+            dr_src = path.with_name(f"{path.stem}DR.txt")
             dr = _plaza_txt(dr_src, 3)
-        if (folder / "Plaza1_TD.txt").is_file():
-            td_src = folder / "Plaza1_TD.txt"
+        if path.with_name(f"{path.stem}TD.txt").is_file():
+            td_src = path.with_name(f"{path.stem}TD.txt")
             td = _plaza_txt(td_src, 4)
     # Ranges are time-stamped events; the public TD holds two blocks out of time order (rows
     # 1989 and 2867 step back 64 s and 50 s), so they are put in time order (stable) here.
@@ -353,16 +366,18 @@ def load_plaza(path) -> PlazaData:
     _check_plaza(path, gt, dr, drp, td, tl, dr_src, td_src)
     td = td[np.argsort(td[:, 0], kind="stable")]
     beacons = {int(row[0]): (float(row[1]), float(row[2])) for row in tl}
-    return PlazaData(gt, dr, drp, td, beacons, str(path), reordered)
+    return PlazaData(gt, dr, drp, td, beacons, str(path), reordered,
+                     path.stem.rstrip("_").lower())
 
 
 #: Plaza methods: the node preset, an optional robust kernel, and whether a range bias is
 #: estimated online.
 PLAZA_METHODS = {
     "paper": ("paper", None, False),
-    "default": ("default", None, False),
-    "default+huber": ("default", "huber", False),
-    "default+bias": ("default", None, True),
+    "node": ("default", None, False),
+    "node+huber": ("default", "huber", False),
+    "node+bias": ("default", None, True),
+    "default": None,  # fg_refine.planar: odometry, heading and range calibration, smoothed
 }
 
 
@@ -385,6 +400,8 @@ def replay_plaza(data: PlazaData, method: str = "default", range_sigma_m: float 
     """
     if method not in PLAZA_METHODS:
         raise RealDataError(f"method must be one of {', '.join(PLAZA_METHODS)}, got {method!r}")
+    if PLAZA_METHODS[method] is None:
+        return replay_plaza_planar(data)
     preset, kernel, estimate_bias = PLAZA_METHODS[method]
     cfg = fr.NodeConfig.paper() if preset == "paper" else fr.NodeConfig()
     if kernel:
@@ -432,3 +449,53 @@ def replay_plaza(data: PlazaData, method: str = "default", range_sigma_m: float 
     return pd.DataFrame(rows, columns=["time_s", "beacon", "range_m", "truth_x", "truth_y",
                                        "dr_x", "dr_y", "refined_x", "refined_y", "dr_err",
                                        "refined_err", "flagged", "bias_m"])
+
+
+def _odometry_until(data: PlazaData, t: float, cursor: list) -> list[tuple[float, float]]:
+    """The DR increments from the cursor (row, time reached) up to time t, the row that
+    straddles t split in proportion to time. DR row k covers (DRp[k] time, DR[k] time]."""
+    dr, drp = data.dr, data.drp
+    out = []
+    k, reached = cursor
+    while k < dr.shape[0]:
+        start, end = drp[k, 0], dr[k, 0]
+        share = (min(t, end) - max(reached, start)) / (end - start) if end > start else 1.0
+        if share > 0.0:
+            out.append((dr[k, 1] * share, dr[k, 2] * share))
+        if t < end:
+            cursor[:] = [k, t]
+            return out
+        k, reached = k + 1, end
+    cursor[:] = [k, reached]
+    return out
+
+
+#: A range whose residual at the estimate exceeds this many of its sigmas is reported as an
+#: outlier (``flagged``; 0.27 % of ranges for Gaussian noise of the sigma in use).
+OUTLIER_SIGMAS = 3.0
+
+
+def replay_plaza_planar(data: PlazaData, config: fr.PlanarConfig | None = None) -> pd.DataFrame:
+    """Plaza with fg_refine.planar: the estimator reads the start pose, DR and the ranges only
+    (truth is read for scoring); rows as :func:`replay_plaza`, ``flagged`` where the range's
+    residual at the estimate exceeds OUTLIER_SIGMAS of the sigma it entered with, ``bias_m`` the
+    beacon's offset learned so far, ``scale`` its scale error."""
+    gt, drp = data.gt, data.drp
+    node = fr.PlanarNode(data.beacons, gt[0, 1:4], float(gt[0, 0]), config)
+    cursor = [0, float(drp[0, 0])]
+    rows = []
+    for t, _, beacon, rng_m in data.td:
+        for d, dth in _odometry_until(data, float(t), cursor):
+            node.odometry(d, dth)
+        sigma = node.range_sigma_m  # the sigma this range enters with
+        est = node.range(float(t), int(beacon), float(rng_m))
+        offset, scale = node.calibration()[int(beacon)]
+        resid = node.residual(est.position, int(beacon), float(rng_m))
+        truth = np.array([np.interp(t, gt[:, 0], gt[:, 1]), np.interp(t, gt[:, 0], gt[:, 2])])
+        dr_xy = np.array([np.interp(t, drp[:, 0], drp[:, 1]), np.interp(t, drp[:, 0], drp[:, 2])])
+        rows.append((float(t), int(beacon), float(rng_m), *truth, *dr_xy, *est.position,
+                     float(np.hypot(*(dr_xy - truth))), float(np.hypot(*(est.position - truth))),
+                     abs(resid) > OUTLIER_SIGMAS * sigma, offset, scale))
+    return pd.DataFrame(rows, columns=["time_s", "beacon", "range_m", "truth_x", "truth_y",
+                                       "dr_x", "dr_y", "refined_x", "refined_y", "dr_err",
+                                       "refined_err", "flagged", "bias_m", "scale"])

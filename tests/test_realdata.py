@@ -156,6 +156,20 @@ def test_plaza_loader_sorts_ranges_and_refuses_bad_files(tmp_path):
         rd.replay_plaza(data, "best")
 
 
+def test_plaza_loader_names_the_recording_after_its_file(tmp_path):
+    _plaza_mat(tmp_path / "Plaza2_.mat")
+    assert rd.load_plaza(tmp_path / "Plaza2_.mat").name == "plaza2"
+    assert rd.load_plaza(tmp_path).name == "plaza2"       # the one .mat of the folder
+    _plaza_mat(tmp_path / "Other_.mat")
+    with pytest.raises(rd.RealDataError, match="expected one Plaza .mat file in the folder"):
+        rd.load_plaza(tmp_path)
+    # ranges outside the time of the truth and the odometry: the recordings do not overlap
+    _plaza_mat(tmp_path / "late.mat", td=np.array([[1.5, 2, 0, 5.0], [1e6, 2, 1, 4.0]]))
+    with pytest.raises(rd.RealDataError, match=r"late.mat \[TD\]: row 2: column 'time' lies "
+                                               "outside the truth"):
+        rd.load_plaza(tmp_path / "late.mat")
+
+
 def test_plaza_folder_reads_the_txt_tables_and_names_bad_rows(tmp_path):
     _plaza_mat(tmp_path / "Plaza1_.mat")
     (tmp_path / "Plaza1_TD.txt").write_text("1.5 2 0 5.0\n3.5 2 1 4.5\n")
@@ -181,14 +195,14 @@ def test_plaza_replay_on_a_toy_plaza(tmp_path):
     rng_true = np.array([math.hypot(truth[k, 0] - beacons[b][0], -beacons[b][1])
                          for k, b in enumerate(ids)])
     _plaza_mat(path, td=np.c_[t, np.full_like(t, 2), ids, rng_true])
-    rows = rd.replay_plaza(rd.load_plaza(path), "default", range_sigma_m=0.1)
+    rows = rd.replay_plaza(rd.load_plaza(path), "node", range_sigma_m=0.1)
     np.testing.assert_allclose(rows.truth_x, t)           # interpolated in time
     assert rows.dr_err.max() < 1e-12                       # DRp is the truth here
     assert rows.refined_err.max() < 1e-6 and not rows.flagged.any()
     # a 2 m bias on every range: the refinement is pulled off; the bias estimate learns it
     _plaza_mat(path, td=np.c_[t, np.full_like(t, 2), ids, rng_true + 2.0])
     biased = rd.replay_plaza(rd.load_plaza(path), "paper", range_sigma_m=0.1)
-    fixed = rd.replay_plaza(rd.load_plaza(path), "default+bias", range_sigma_m=0.1)
+    fixed = rd.replay_plaza(rd.load_plaza(path), "node+bias", range_sigma_m=0.1)
     assert biased.refined_err.mean() > 0.3
     assert fixed.bias_m.iloc[-1] == pytest.approx(2.0, abs=0.2)
     assert fixed.refined_err.iloc[-3:].max() < biased.refined_err.iloc[-3:].min()
@@ -263,12 +277,16 @@ def test_plaza_replay_beats_dead_reckoning():
     folder = rd.load_plaza(PLAZA.parent)                  # the .txt tables agree with the .mat
     np.testing.assert_array_equal(folder.td, data.td)
     np.testing.assert_array_equal(folder.dr, data.dr)
-    rows = rp.replay_plaza_all(data, ["paper", "default+bias"])
-    summary = rp.plaza_summary(rows)
+    rows = rp.replay_plaza_all(data, ["paper", "node+bias", "default"])
+    summary = rp.plaza_summary(rows, data.name)
     assert (summary.refined_mean < summary.local_mean).all()
     dr_p95 = rows.groupby("preset").dr_err.quantile(0.95)
     by = summary.set_index("preset")
     assert (by.refined_p95 < dr_p95.reindex(by.index)).all()
     # the online bias estimate finds the ranges' positive bias (the README: 2.8 m on average)
-    last_bias = rows[rows.preset == "default+bias"].bias_m.iloc[-1]
+    last_bias = rows[rows.preset == "node+bias"].bias_m.iloc[-1]
     assert 1.5 < last_bias < 4.0
+    # the default (odometry, heading and range calibration, smoothed: the issue's targets)
+    d = by.loc["default"]
+    assert d.refined_mean <= 0.5 and d.refined_p95 <= 1.2 and d.honest_flag_rate < 0.05
+    assert summary.trial.unique().tolist() == ["plaza1"]
