@@ -118,8 +118,10 @@ def _many() -> argparse.ArgumentParser:
     many = _Parser(add_help=False)
     many.add_argument("--runs", type=_positive_int, default=100, help="runs (default 100)")
     many.add_argument("--seed", type=_seed, default=0, help="master seed (default 0)")
-    many.add_argument("--executor", choices=EXECUTORS, default="serial",
-                      help="serial (default), process (local pool) or dask")
+    many.add_argument("--executor", choices=("auto", *EXECUTORS), default="auto",
+                      help="auto (default: a process pool of every core when the runs are "
+                      "estimated at over half a second, else serial), serial, process (local "
+                      "pool) or dask; every choice writes the same tables")
     many.add_argument("--jobs", type=_positive_int, default=None,
                       help="workers for process/dask (default: the number of CPUs)")
     many.add_argument("--scheduler", metavar="ADDRESS", default=None,
@@ -228,7 +230,17 @@ def _options(args, out: Path, runner: Runner | None = None) -> ex.RunOptions:
                          cache_dir=out / ".chunks", resume=args.resume, runner=runner)
 
 
-def _runner(args) -> Runner:
+#: ``--executor auto`` starts a process pool when the work is estimated at this many seconds
+#: or more (sim.footprint): below it, starting the workers (about 0.3 s) does not pay.
+AUTO_PROCESS_S = 0.5
+
+
+def _runner(args, scenario: sim.Scenario) -> Runner:
+    """The executor of an experiment; ``auto`` is resolved here, from the work's estimate."""
+    if args.executor == "auto":
+        _, seconds = sim.footprint(scenario, args.runs, args.backend)
+        args.executor = "process" if (os.cpu_count() or 1) > 1 and seconds >= AUTO_PROCESS_S \
+            else "serial"
     if args.scheduler and args.executor != "dask":
         raise UsageError("fg-refine: --scheduler needs --executor dask")
     return Runner(args.executor, args.jobs or (os.cpu_count() or 1), args.scheduler)
@@ -279,7 +291,7 @@ def _write_sweep(args, out: Path, result: ex.SweepResult) -> list[Path]:
 
 def cmd_ensemble(args, out: Path) -> list[Path]:
     scenario = _scenario(args)
-    with _runner(args) as runner:
+    with _runner(args, scenario) as runner:
         result = ex.ensemble(scenario, args.runs, args.seed, _progress(args, "ensemble"),
                              _options(args, out, runner))
     return _write_ensemble(args, out, result)
@@ -287,7 +299,7 @@ def cmd_ensemble(args, out: Path) -> list[Path]:
 
 def cmd_cold_start(args, out: Path) -> list[Path]:
     scenario = _scenario(args)
-    with _runner(args) as runner:
+    with _runner(args, scenario) as runner:
         result = ex.cold_start(scenario, args.runs, args.seed, _progress(args, "cold-start"),
                                options=_options(args, out, runner))
     return _write_cold(args, out, result)
@@ -297,7 +309,7 @@ def cmd_malicious(args, out: Path) -> list[Path]:
     scenario = _scenario(args)
     if args.attack:
         scenario = scenario.with_(adversary={"attack": args.attack})
-    with _runner(args) as runner:
+    with _runner(args, scenario) as runner:
         result = ex.malicious_sweep(scenario, args.runs, args.seed, args.fractions,
                                     _progress(args, "malicious"), _options(args, out, runner))
     return _write_sweep(args, out, result)
@@ -309,7 +321,7 @@ def cmd_reproduce(args, out: Path) -> list[Path]:
     written = [write_table(rows, out / "epochs", args.tables),
                save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
                            args.format)]
-    with _runner(args) as runner:
+    with _runner(args, scenario) as runner:
         ens, cold, sweep = ex.reproduce(scenario, args.runs, args.seed,
                                         _progress(args, "reproduce"), _options(args, out, runner))
     written += _write_ensemble(args, out, ens)
@@ -330,7 +342,7 @@ def cmd_compare(args, out: Path) -> list[Path]:
     from .compare import compare_presets
 
     base = sim.Scenario.load(args.config) if args.config else sim.Scenario.paper()
-    with _runner(args) as runner:
+    with _runner(args, base) as runner:
         table = compare_presets(base, _names(args.presets), args.variants, args.runs, args.seed,
                                 args.attack, _options(args, out, runner),
                                 _progress(args, "compare"))
