@@ -268,25 +268,25 @@ def cmd_run(args, out: Path) -> list[Path]:
 
 
 def _write_ensemble(args, out: Path, result: ex.EnsembleResult) -> list[Path]:
-    fig = fg.ensemble_figure(result.epochs)
-    return [write_table(result.epochs, out / "ensemble_epochs", args.tables),
-            write_table(result.runs, out / "ensemble_runs", args.tables),
-            save_figure(fig, out / f"ensemble.{args.format}", args.format)]
+    written = [write_table(result.epochs, out / "ensemble_epochs", args.tables),
+               write_table(result.runs, out / "ensemble_runs", args.tables)]
+    return written + [save_figure(fg.ensemble_figure(result.epochs),
+                                  out / f"ensemble.{args.format}", args.format)]
 
 
 def _write_cold(args, out: Path, result: ex.ColdStartResult) -> list[Path]:
-    fig = fg.cold_start_figure(result.epochs, result.runs)
-    return [write_table(result.summary, out / "cold_start_summary", args.tables),
-            write_table(result.epochs, out / "cold_start_epochs", args.tables),
-            write_table(result.runs, out / "cold_start_runs", args.tables),
-            save_figure(fig, out / f"cold_start.{args.format}", args.format)]
+    written = [write_table(result.summary, out / "cold_start_summary", args.tables),
+               write_table(result.epochs, out / "cold_start_epochs", args.tables),
+               write_table(result.runs, out / "cold_start_runs", args.tables)]
+    return written + [save_figure(fg.cold_start_figure(result.epochs, result.runs),
+                                  out / f"cold_start.{args.format}", args.format)]
 
 
 def _write_sweep(args, out: Path, result: ex.SweepResult) -> list[Path]:
-    fig = fg.sweep_figure(result.table)
-    return [write_table(result.table, out / "malicious_sweep", args.tables),
-            write_table(result.runs, out / "malicious_runs", args.tables),
-            save_figure(fig, out / f"malicious_sweep.{args.format}", args.format)]
+    written = [write_table(result.table, out / "malicious_sweep", args.tables),
+               write_table(result.runs, out / "malicious_runs", args.tables)]
+    return written + [save_figure(fg.sweep_figure(result.table),
+                                  out / f"malicious_sweep.{args.format}", args.format)]
 
 
 def cmd_ensemble(args, out: Path) -> list[Path]:

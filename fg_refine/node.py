@@ -419,8 +419,9 @@ class UavNode:
         name = MODES[int(mode[0])]
         return Prior(pos[0], cov[0], name == "low_confidence"), name
 
-    def _candidates(self, items) -> Candidates:
-        """The neighbours as one row of candidates, in their natural id order."""
+    def _candidates(self, items) -> tuple[Candidates, list]:
+        """The neighbours as one row of candidates, in their natural id order (and that
+        order)."""
         items = [items[c] for c in np.argsort(natural_rank([nb.id for nb in items]))]
         k = len(items)
         reported = any(nb.covariance is not None for nb in items)

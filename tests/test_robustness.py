@@ -205,3 +205,60 @@ def test_damaged_chunks_are_recomputed(tmp_path, whole_run, hit):
     assert rc == 0, err
     for name in ("ensemble_epochs.csv", "ensemble_runs.csv"):
         assert (out / name).read_bytes() == (whole_run / name).read_bytes()
+
+
+# --- the cases an adversarial user tried, one by one ------------------------------------------
+
+def _case(tmp_path, name):
+    """Set up case ``name``; returns the CLI arguments that must fail with one line."""
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    if name == "binary config":
+        (tmp_path / "junk.toml").write_bytes(bytes(range(256)))
+        return ["run", "--config", str(tmp_path / "junk.toml"), "--out", str(out)]
+    if name == "table name taken by a directory":
+        (out / "epochs.csv").mkdir()
+        return ["run", "--out", str(out)]
+    if name == "chunk store is a file":
+        (out / ".chunks").write_text("")
+        return ["ensemble", "--runs", "2", "--out", str(out)]
+    if name == "no honest UAV":
+        (tmp_path / "s.toml").write_text("[adversary]\nfraction = 1.0\n")
+        return ["ensemble", "--runs", "2", "--config", str(tmp_path / "s.toml"), "--out", str(out)]
+    if name == "a trillion runs":
+        return ["ensemble", "--runs", str(10**12), "--out", str(out)]
+    if name == "a billion UAVs":
+        (tmp_path / "s.toml").write_text("[world]\nn_uavs = 1000000000\n")
+        return ["run", "--config", str(tmp_path / "s.toml"), "--out", str(out)]
+    if name == "duplicate fractions":
+        return ["malicious", "--runs", "2", "--fractions", "0.2,0.2,0.1", "--out", str(out)]
+    if name == "fraction 1":
+        return ["malicious", "--runs", "2", "--fractions", "0,1", "--out", str(out)]
+    if name == "epoch beyond the run":
+        return ["run", "--epoch", "999", "--out", str(out)]
+    if name == "scheduler without dask":
+        return ["ensemble", "--runs", "2", "--scheduler", "tcp://127.0.0.1:1", "--out", str(out)]
+    mat = tmp_path / "Plaza1_.mat"
+    if name == "empty mat":
+        mat.write_bytes(b"")
+    elif name == "text mat":
+        mat.write_text("not a MATLAB file\n")
+    elif name == "cut mat":
+        _plaza_mat(mat)
+        mat.write_bytes(mat.read_bytes()[:100])
+    elif name == "csv folder":
+        (tmp_path / "murp" / "7" / "7_base-1_targ-2_win-1_step-1.csv").mkdir(parents=True)
+        return ["replay", "murp", "--data", str(tmp_path / "murp"), "--out", str(out)]
+    return ["replay", "plaza", "--data", str(mat), "--out", str(out)]
+
+
+@pytest.mark.parametrize("name", [
+    "binary config", "table name taken by a directory", "chunk store is a file", "no honest UAV",
+    "a trillion runs", "a billion UAVs", "duplicate fractions", "fraction 1",
+    "epoch beyond the run", "scheduler without dask", "empty mat", "text mat", "cut mat",
+    "csv folder"])
+def test_each_reported_case_is_one_line_and_exit_2(tmp_path, name):
+    rc, err = _cli(_case(tmp_path, name))
+    assert rc == 2, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not [p for p in (tmp_path / "out").glob("*.csv") if p.is_file()]  # no table made
