@@ -294,13 +294,34 @@ def _plaza_txt(path: Path, width: int) -> np.ndarray:
 MAX_UWB_RANGE_M = 1000.0
 
 
-def _read_mat(path: Path) -> dict:
+def _load_mat_variables(path: str) -> dict:
+    """scipy's MATLAB reader, in the child process of :func:`_read_mat`: the variables as
+    plain objects, or the error it raised as a string."""
     from scipy.io import loadmat
 
     try:
-        return loadmat(path)
+        return {k: v for k, v in loadmat(path).items() if not k.startswith("__")}
     except Exception as exc:  # empty, text, truncated: whatever the MATLAB reader raises
-        raise RealDataError(f"{path}: not a readable MATLAB file ({exc})") from None
+        return {"__error__": str(exc) or type(exc).__name__}
+
+
+def _read_mat(path: Path) -> dict:
+    """The variables of a .mat file. scipy's reader can crash the interpreter on damaged bytes
+    (a segmentation fault in its v5 reader, found by tests/test_robustness.py), so it runs in a
+    child process: a crash there is an error naming the file, not the end of this one."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+        try:
+            mat = pool.submit(_load_mat_variables, str(path)).result()
+        except BrokenProcessPool:
+            raise RealDataError(f"{path}: not a readable MATLAB file (the reader crashed "
+                                "on it)") from None
+    if "__error__" in mat:
+        raise RealDataError(f"{path}: not a readable MATLAB file ({mat['__error__']})")
+    return mat
 
 
 def _check_plaza(path, gt, dr, drp, td, tl, dr_src, td_src) -> None:

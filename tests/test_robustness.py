@@ -168,7 +168,8 @@ def test_murp_loader_on_damaged_files(tmp_path, hit, which):
     assert np.all(trial.range_m[np.isfinite(trial.range_m)] >= 0)
 
 
-@FAST
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(hit=damage)
 def test_plaza_loader_on_damaged_files(tmp_path, hit):
     path = tmp_path / "Plaza1_.mat"
