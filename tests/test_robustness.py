@@ -22,7 +22,8 @@ from analysis.cli import main
 from sim import realdata as rd
 from tests.test_realdata import _plaza_mat, _toy_trial
 
-FAST = settings(max_examples=60, deadline=None,
+# derandomize: the same examples every run (CI reproducible); widen max_examples locally to hunt
+FAST = settings(max_examples=60, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 # every kind of float an adversary would try, in and beyond the physical bounds
@@ -117,7 +118,7 @@ def _cli(args) -> tuple[int, str]:
     return rc, err.getvalue()
 
 
-@settings(max_examples=40, deadline=None,
+@settings(max_examples=40, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(section=st.sampled_from(sorted(KEYS)), data=st.data(), value=toml_values)
 def test_cli_on_random_scenario_values(tmp_path, section, data, value):
@@ -168,7 +169,7 @@ def test_murp_loader_on_damaged_files(tmp_path, hit, which):
     assert np.all(trial.range_m[np.isfinite(trial.range_m)] >= 0)
 
 
-@settings(max_examples=25, deadline=None,
+@settings(max_examples=25, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(hit=damage)
 def test_plaza_loader_on_damaged_files(tmp_path, hit):
@@ -192,7 +193,7 @@ def whole_run(tmp_path_factory):
     return out
 
 
-@settings(max_examples=15, deadline=None,
+@settings(max_examples=15, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(hit=damage)
 def test_damaged_chunks_are_recomputed(tmp_path, whole_run, hit):
