@@ -21,6 +21,18 @@ Models and the ``[adversary]`` parameters they read:
 - ``drift``: each malicious UAV walks its report away along its own random direction by
   drift_m_per_epoch per epoch (below any per-epoch jump test), claiming report_sigma_m^2 I.
 - ``on-off``: spoofing for on_epochs, then honest-looking broadcasts for off_epochs, repeating.
+
+Attacks on the victims' own fixes (OWN_FIX_ATTACKS; the victims are honest UAVs, no UAV is
+malicious, the reported covariance of a fix is left as the receiver claims):
+
+- ``gnss-drift``: from epoch DRIFT_ONSET_EPOCH each victim's fix moves away at drift_mps along
+  its own random horizontal direction;
+- ``gnss-jump``: at epoch JUMP_ONSET_EPOCH each victim's fix jumps jump_m along its own random
+  horizontal direction and stays offset;
+- ``gnss-regional``: one spoofer at a random point of the box; from DRIFT_ONSET_EPOCH the
+  victims are the UAVs nearest to it then, and all drift along one shared direction (coherent:
+  ranges among victims agree);
+- ``gnss-denied``: the victims have no fix from DRIFT_ONSET_EPOCH to the end (jamming).
 """
 
 from __future__ import annotations
@@ -29,10 +41,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .scenario import Adversary
+from .scenario import OWN_FIX_ATTACKS, Adversary
 
 __all__ = ["ATTACK_MODELS", "make_attack", "Spoofing", "CovarianceLie", "RangeBias",
-           "Collusion", "Drift", "OnOff"]
+           "Collusion", "Drift", "OnOff", "OwnFix", "DRIFT_ONSET_EPOCH", "JUMP_ONSET_EPOCH"]
+
+#: When the own-fix attacks start: after the published 10-epoch cold start.
+DRIFT_ONSET_EPOCH = 12
+JUMP_ONSET_EPOCH = 15
 
 
 def _isotropic(sigma_m: float, n: int) -> np.ndarray:
@@ -137,6 +153,67 @@ ATTACK_MODELS = {
     "drift": lambda c: Drift(c.drift_m_per_epoch, c.report_sigma_m),
     "on-off": lambda c: OnOff(c.spoof_box_m, c.on_epochs, c.off_epochs, c.report_sigma_m),
 }
+
+
+class _NoBroadcastLie(_Attack):
+    """The neighbours' side of an own-fix attack: nobody is malicious."""
+
+    def broadcast(self, epoch, truth, malicious, rng):
+        return truth, None
+
+
+for _name in OWN_FIX_ATTACKS:
+    ATTACK_MODELS[_name] = lambda c: _NoBroadcastLie()
+
+
+@dataclass
+class OwnFix:
+    """An own-fix attack of one run (the module docstring). ``victims`` (N,) the chosen UAVs
+    (for ``gnss-regional``: chosen at onset, the nearest to ``spoofer``), ``direction`` (N, 3)
+    unit horizontal vectors (one shared vector for ``gnss-regional``)."""
+
+    kind: str
+    drift_mps: float
+    jump_m: float
+    victims: np.ndarray
+    direction: np.ndarray
+    spoofer: np.ndarray
+
+    @classmethod
+    def draw(cls, config: Adversary, box_m: float, victims: np.ndarray, rng) -> OwnFix:
+        """The run's victims, directions and spoofer point, from its own-fix stream."""
+        angle = rng.uniform(0.0, 2.0 * np.pi, victims.shape[0])
+        spoofer = rng.uniform(0.0, box_m, 3)
+        if config.attack == "gnss-regional":
+            angle[:] = angle[0]
+            victims = np.zeros_like(victims)  # chosen at onset
+        direction = np.stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)], axis=1)
+        return cls(config.attack, config.drift_mps, config.jump_m, victims.copy(), direction,
+                   spoofer)
+
+    @property
+    def onset(self) -> int:
+        return JUMP_ONSET_EPOCH if self.kind == "gnss-jump" else DRIFT_ONSET_EPOCH
+
+    def apply(self, epoch: int, dt_s: float, truth, fix_pos, available, n_victims: int) -> None:
+        """Spoof or jam this epoch's fixes of the victims (in place); ``truth`` (N, 3)."""
+        if epoch < self.onset:
+            return
+        if self.kind == "gnss-regional" and epoch == self.onset:
+            nearest = np.argsort(np.linalg.norm(truth - self.spoofer, axis=1),
+                                 kind="stable")[:n_victims]
+            self.victims[nearest] = True
+        v = self.victims
+        if self.kind == "gnss-denied":
+            available[v] = False
+        elif self.kind == "gnss-jump":
+            fix_pos[v] += self.jump_m * self.direction[v]
+        else:
+            fix_pos[v] += self.drift_mps * (epoch - self.onset + 1) * dt_s * self.direction[v]
+
+    def attacked(self, epoch: int) -> np.ndarray:
+        """Which UAVs' fixes are under attack at ``epoch``."""
+        return self.victims & (epoch >= self.onset)
 
 
 def make_attack(config: Adversary):

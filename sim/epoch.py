@@ -59,8 +59,8 @@ class Epoch:
     """What the world gives epoch t of R runs x N UAVs: truth (R, N, 3); the fixes fix_pos
     (R, N, 3), fix_cov (R, N, 3, 3), available (R, N), low_confidence (cold-start fixes flagged
     by their stack); cold (R, N) the cold-start phase; baseline (R, N, 3) the latest fix held;
-    n_heard (R, N); the messages; measured_vel (R * N, 3) or None; now and the messages' stamp
-    (s)."""
+    n_heard (R, N); own_fix_attacked (R, N) the fixes an own-fix attack spoofs or jams; the
+    messages; measured_vel (R * N, 3) or None; now and the messages' stamp (s)."""
 
     t: int
     now: float
@@ -73,6 +73,7 @@ class Epoch:
     cold: np.ndarray
     baseline: np.ndarray
     n_heard: np.ndarray
+    own_fix_attacked: np.ndarray
     messages: Messages
     measured_vel: np.ndarray | None
 
@@ -175,6 +176,10 @@ class SimWorld:
         cohort_out = self.cohort & (t < fx.cohort_epochs)
         missing = ((self.loss_u[:, t] < fx.loss_probability) & (t >= fx.cold_epochs)) | cohort_out
         available = ~missing
+        for r, d in enumerate(self.draws):  # the own-fix attacks spoof or jam victims' fixes
+            if d.own_fix is not None:
+                d.own_fix.apply(t, self.scenario.world.dt_s, self.pos[r], fix_pos[r],
+                                available[r], d.n_victims)
         self.baseline = np.where(available[..., None], fix_pos, self.baseline)
         return fix_pos, fix_cov, available, cold_window | cohort_out
 
@@ -279,7 +284,11 @@ class SimWorld:
         fx = self.scenario.fixes
         return Epoch(t, t * dt, (t - 1) * dt, self.pos, fix_pos, fix_cov, available,
                      bool(t < fx.cold_epochs and fx.cold_low_confidence), cold,
-                     self.baseline, n_heard, msgs, measured_vel)
+                     self.baseline, n_heard, self._attacked(t), msgs, measured_vel)
+
+    def _attacked(self, t: int) -> np.ndarray:
+        return np.stack([d.own_fix.attacked(t) if d.own_fix is not None
+                         else np.zeros(self.n, dtype=bool) for d in self.draws])
 
     def _log(self, t: int, m: Messages, dist: np.ndarray) -> None:
         """One dict per message (``sim.run(messages=...)``)."""

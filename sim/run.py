@@ -43,6 +43,7 @@ COLUMNS = {
     "cold": "in its cold-start phase (cold window or cohort outage)",
     "cohort": "member of the cold-start cohort (no fix before fixes.cohort_epochs)",
     "fix_available": "a local fix exists this epoch",
+    "own_fix_attacked": "an own-fix attack (gnss-*) spoofs or jams this UAV's fix this epoch",
     "mode": "how the node's prior was made: fix, low_confidence or loss ('' for malicious)",
     "truth_x": "true position (m)", "truth_y": "", "truth_z": "",
     "local_x": "local fix (m), NaN when missing", "local_y": "", "local_z": "",
@@ -196,7 +197,7 @@ def frame_of(arrays: dict[str, np.ndarray]) -> pd.DataFrame:
     frame = pd.DataFrame({name: arrays[name].reshape(-1) for name in COLUMNS})
     for name in ("run", "seed", "epoch", "uav"):
         frame[name] = frame[name].astype(np.int64)
-    for name in ("honest", "cold", "cohort", "fix_available"):
+    for name in ("honest", "cold", "cohort", "fix_available", "own_fix_attacked"):
         frame[name] = frame[name].astype(bool)
     frame["mode"] = _MODE_NAMES[arrays["mode"].reshape(-1)].astype(str)
     return frame
@@ -261,6 +262,7 @@ class _Columns:
         o = {name: self.out[name][:, ep.t] for name in self.out}
         o["cold"][:] = ep.cold
         o["fix_available"][:] = ep.available
+        o["own_fix_attacked"][:] = ep.own_fix_attacked
         o["mode"][:] = np.where(h, step.mode.reshape(r_count, n), NO_NODE)
         for axis, c in enumerate("xyz"):
             o[f"truth_{c}"][:] = pos[..., axis]

@@ -27,12 +27,16 @@ __all__ = [
     "Refine",
     "Scenario",
     "ATTACKS",
+    "OWN_FIX_ATTACKS",
     "PRESETS",
 ]
 
 #: Adversary models the simulator knows (see sim/adversary.py for each model).
 ATTACKS = ("spoofing", "covariance-lie", "range-enlarge", "range-reduce", "collusion", "drift",
-           "on-off")
+           "on-off", "gnss-drift", "gnss-jump", "gnss-regional", "gnss-denied")
+#: The attacks on the victims' own fixes (sim/adversary.py): ``fraction`` is then the share of
+#: UAVs that are victims, and no UAV is malicious.
+OWN_FIX_ATTACKS = ("gnss-drift", "gnss-jump", "gnss-regional", "gnss-denied")
 #: Refinement presets: the published method and this toolkit's default.
 PRESETS = ("paper", "default")
 
@@ -115,7 +119,7 @@ _LIMITS: dict[str, dict[str, dict[str, Any]]] = {
     "adversary": {"fraction": _UNIT, "spoof_box_m": _NONNEG, "claimed_sigma_m": _POSITIVE,
                   "range_bias_m": _NONNEG, "collusion_offset_m": _NONNEG,
                   "drift_m_per_epoch": _NONNEG, "on_epochs": _COUNT, "off_epochs": _COUNT0,
-                  "report_sigma_m": _POSITIVE},
+                  "report_sigma_m": _POSITIVE, "drift_mps": _NONNEG, "jump_m": _NONNEG},
 }
 
 
@@ -241,7 +245,8 @@ class Adversary(_Section):
     """round(fraction * n_uavs) malicious UAVs, chosen uniformly per run, running ``attack``
     (one of ATTACKS; each model and the parameters it reads are documented in sim/adversary.py).
     ``spoofing`` (published): each epoch each broadcasts truth + U(-spoof_box_m, spoof_box_m) per
-    axis (a fresh draw) and no covariance."""
+    axis (a fresh draw) and no covariance. The attacks of OWN_FIX_ATTACKS spoof or jam the own
+    fixes of round(fraction * n_uavs) honest victims instead (``drift_mps``, ``jump_m``)."""
 
     def _more(self) -> None:
         _check(self.attack in ATTACKS, "adversary.attack", self.attack,
@@ -257,6 +262,8 @@ class Adversary(_Section):
     on_epochs: int = 5
     off_epochs: int = 5
     report_sigma_m: float = 1.0
+    drift_mps: float = 1.0
+    jump_m: float = 30.0
 
 
 #: Node options that a scenario sets in [links] (and the epoch length, from [world]).
@@ -396,7 +403,7 @@ class Scenario:
 
     def __post_init__(self) -> None:
         n, f = self.world.n_uavs, self.adversary.fraction
-        if int(round(f * n)) >= n:
+        if self.adversary.attack not in OWN_FIX_ATTACKS and int(round(f * n)) >= n:
             raise ScenarioError(f"adversary.fraction = {f!r} makes all {n} UAVs malicious: no "
                                 "honest UAV is left to measure; use a fraction below "
                                 f"{(n - 0.5) / n:.3g}")

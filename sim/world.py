@@ -13,14 +13,16 @@ import math
 
 import numpy as np
 
-from .scenario import Scenario
+from .adversary import OwnFix
+from .scenario import OWN_FIX_ATTACKS, Scenario
 
 __all__ = ["STREAMS", "streams", "reflect", "range_sigma", "RunDraws", "links_within",
            "DENSE_DISCOVERY_MAX", "gauss_markov", "link_normals", "measured_ranges"]
 
 #: Names of the independent random streams of one run, in spawn order.
 STREAMS = ("motion", "scales", "fix_noise", "loss", "ranging", "adversary_choice",
-           "adversary_noise", "initial", "cohort", "links", "velocity", "link_errors", "nlos")
+           "adversary_noise", "initial", "cohort", "links", "velocity", "link_errors", "nlos",
+           "own_fix")
 
 #: Up to this many UAVs, neighbour discovery uses the all-pairs distance matrix; above it a
 #: k-d tree (scipy.spatial.cKDTree), whose cost grows with N log N instead of N^2.
@@ -72,6 +74,13 @@ class RunDraws:
         self.malicious = np.zeros(n, dtype=bool)
         n_bad = int(round(adv.fraction * n))
         self.malicious[rng["adversary_choice"].choice(n, size=n_bad, replace=False)] = True
+        #: the own-fix attack of this run (sim.adversary.OwnFix), or None: its victims are
+        #: the UAVs drawn above, and then nobody is malicious
+        self.own_fix = None
+        if adv.attack in OWN_FIX_ATTACKS:
+            self.own_fix = OwnFix.draw(adv, w.box_m, self.malicious, rng["own_fix"])
+            self.n_victims = n_bad
+            self.malicious = np.zeros(n, dtype=bool)
         self.cohort = np.zeros(n, dtype=bool)
         if fx.cohort_size:
             k = min(fx.cohort_size, n)

@@ -95,3 +95,45 @@ def test_cli_attack_option(tmp_path):
     res = subprocess.run([sys.executable, "-m", "analysis", "malicious", "--attack", "jam",
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "invalid choice: 'jam'" in res.stderr
+
+
+def _own_fix_rows(attack, fraction=0.3, **adversary):
+    s = sim.Scenario.paper().with_(adversary={"attack": attack, "fraction": fraction,
+                                              **adversary},
+                                   fixes={"loss_probability": 0.0})
+    rows = sim.run(s, 4)
+    offset = np.stack([rows.local_x - rows.truth_x, rows.local_y - rows.truth_y,
+                       rows.local_z - rows.truth_z], axis=1)
+    return rows, offset
+
+
+def test_own_fix_attacks_move_or_jam_the_victims_fixes():
+    """The published scenario with 30 % victims (3 of 10): nobody is malicious; from its onset
+    an attack moves (or removes) exactly the victims' fixes, by what it says."""
+    from sim.adversary import DRIFT_ONSET_EPOCH, JUMP_ONSET_EPOCH
+
+    clean, clean_off = _own_fix_rows("spoofing", 0.0)
+    for attack, onset in (("gnss-drift", DRIFT_ONSET_EPOCH), ("gnss-jump", JUMP_ONSET_EPOCH),
+                          ("gnss-regional", DRIFT_ONSET_EPOCH)):
+        rows, off = _own_fix_rows(attack, drift_mps=2.0, jump_m=30.0)
+        assert rows.honest.all()
+        hit = rows.own_fix_attacked.to_numpy()
+        victims = set(rows.uav[hit])
+        assert len(victims) == 3 and not hit[rows.epoch < onset].any()
+        extra = off - clean_off                           # the spoofed part of each fix
+        moved = np.linalg.norm(extra, axis=1)
+        assert moved[~hit].max() < 1e-9                   # nothing else changed
+        assert np.abs(extra[hit, 2]).max() < 1e-9         # horizontal only
+        if attack == "gnss-jump":
+            np.testing.assert_allclose(moved[hit], 30.0)
+        else:                                            # 2 m/s x (epochs since onset + 1)
+            np.testing.assert_allclose(moved[hit], 2.0 * (rows.epoch[hit] - onset + 1))
+        if attack == "gnss-regional":                     # one shared direction
+            last = rows.epoch == rows.epoch.max()
+            dirs = extra[hit & last] / moved[hit & last][:, None]
+            np.testing.assert_allclose(dirs, np.repeat(dirs[:1], len(dirs), axis=0))
+    rows, _ = _own_fix_rows("gnss-denied", 0.5)
+    hit = rows.own_fix_attacked.to_numpy()
+    assert hit.any() and not rows.fix_available[hit].any()
+    assert rows.fix_available[~hit].all()
+    assert (rows.refined_err[hit].notna()).all()          # the node carries on without a fix
