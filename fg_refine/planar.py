@@ -208,10 +208,9 @@ class PlanarNode:
         prev, key = self._key(self._k), self._key(self._k + 1)
         odo, noise = self._between()
         self._pending = []
-        estimate = self._smoother.calculateEstimate()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         graph.add(gtsam.BetweenFactorPose2(prev, key, odo, noise))
-        values.insert(key, estimate.atPose2(prev).compose(odo))
+        values.insert(key, self._values.atPose2(prev).compose(odo))
         calib = self._calib[beacon]
         if not self._started[beacon]:
             c = self.config.uwb
@@ -270,17 +269,17 @@ class PlanarNode:
         for key in keys:
             stamps.insert((key, self.time_s))
         self._smoother.update(graph, values, stamps)
+        self._values = self._smoother.calculateEstimate()  # read once per update
 
     def estimate(self) -> PlanarEstimate:
         """The estimate of the latest pose."""
         key = self._key(self._k)
-        pose = self._smoother.calculateEstimate().atPose2(key)
+        pose = self._values.atPose2(key)
         cov = np.asarray(self._smoother.marginalCovariance(key), dtype=float)
         return PlanarEstimate(np.array([pose.x(), pose.y()]), float(pose.theta()),
                               0.5 * (cov + cov.T), self.time_s)
 
     def calibration(self) -> dict:
         """{beacon: (offset m, scale)} as estimated so far (beacons not ranged yet: absent)."""
-        est = self._smoother.calculateEstimate()
-        return {b: tuple(float(x) for x in est.atVector(self._calib[b]))
+        return {b: tuple(float(x) for x in self._values.atVector(self._calib[b]))
                 for b, s in self._started.items() if s}

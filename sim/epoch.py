@@ -214,14 +214,13 @@ class SimWorld:
                                      for r, d in enumerate(self.draws)])
             nlos_excess = np.concatenate([d.rng["nlos"].exponential(rg.nlos_mean_m, per_run[r])
                                           for r, d in enumerate(self.draws)])
-        keys = np.array([d.link_key for d in self.draws], dtype=np.uint64)
+        bounds = np.concatenate([[0], np.cumsum(per_run)])  # pairs are sorted by run
         out = np.empty(dist.shape)
-        for r in range(self.r_count):  # each run's links have their own errors
-            sel = run_of == r
-            out[sel] = measured_ranges(dist[sel], sig[sel], noise[sel], self.scenario,
-                                       int(keys[r]), i[sel], j[sel],
-                                       None if nlos_u is None else nlos_u[sel],
-                                       None if nlos_excess is None else nlos_excess[sel])
+        for r, d in enumerate(self.draws):  # each run's links have their own errors
+            sl = slice(bounds[r], bounds[r + 1])
+            out[sl] = measured_ranges(dist[sl], sig[sl], noise[sl], self.scenario, d.link_key,
+                                      i[sl], j[sl], None if nlos_u is None else nlos_u[sl],
+                                      None if nlos_excess is None else nlos_excess[sl])
         return out
 
     def _attack(self, t: int, run_of, j, noisy):
@@ -287,6 +286,8 @@ class SimWorld:
                      self.baseline, n_heard, self._attacked(t), msgs, measured_vel)
 
     def _attacked(self, t: int) -> np.ndarray:
+        if all(d.own_fix is None for d in self.draws):
+            return np.zeros((self.r_count, self.n), dtype=bool)
         return np.stack([d.own_fix.attacked(t) if d.own_fix is not None
                          else np.zeros(self.n, dtype=bool) for d in self.draws])
 
