@@ -12,6 +12,8 @@ The reductions, per run r and epoch t (means over UAVs, NaN entries left out):
 - ``ensemble``: local_err over honest UAVs with a fix, refined_err over honest UAVs;
 - ``cohort``: baseline_err and refined_err over the cold-start cohort (runs without one drop out);
 - ``final``: final_err, refined_err over honest UAVs at the last epoch;
+- ``own_fix``: no reduction, the tidy rows' run, epoch, uav, honest, own_fix_attacked,
+  own_fix_suspect, refined_err and local_err (analysis.ownfix reduces them);
 - ``rows``: no reduction, every tidy row (``sim.COLUMNS``).
 """
 
@@ -48,7 +50,7 @@ def watch_parent(parent_pid: int) -> None:
 
 #: Part of every chunk's key: bump it when what a chunk holds changes, so that ``--resume``
 #: never mixes chunks of two formats.
-FORMAT = 2
+FORMAT = 3
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,8 @@ NEEDS = {
     "ensemble": ("run", "epoch", "honest", "local_err", "refined_err"),
     "cohort": ("run", "epoch", "cohort", "baseline_err", "refined_err"),
     "final": ("run", "epoch", "honest", "refined_err"),
+    "own_fix": ("run", "epoch", "uav", "honest", "own_fix_attacked", "own_fix_suspect",
+                "refined_err", "local_err"),
 }
 #: The reductions a task can name (module docstring).
 REDUCERS = (*NEEDS, "rows")
@@ -112,9 +116,11 @@ def as_frame(task: Task, columns: dict):
     rows = pd.DataFrame({name: a.reshape(-1) for name, a in columns.items()})
     for name in ("run", "epoch"):
         rows[name] = rows[name].astype(np.int64)
-    for name in ("honest", "cohort"):
+    for name in ("honest", "cohort", "own_fix_attacked", "own_fix_suspect"):
         if name in rows:
             rows[name] = rows[name].astype(bool)
+    if task.reducer == "own_fix":
+        return rows
     if task.reducer == "ensemble":
         return m.honest_epoch_means(rows)
     if task.reducer == "cohort":

@@ -161,6 +161,15 @@ def _add_experiments(sub, common, many) -> None:
     p.add_argument("--attack", choices=sim.ATTACKS, default="spoofing",
                    help="adversary model of the sweep rows (default spoofing)")
     p.set_defaults(handler=cmd_compare)
+    p = sub.add_parser("own-fix", parents=[common, many],
+                       help="victims' own fixes spoofed, jumped or jammed: own_fix_sweep.csv")
+    p.add_argument("--attack", choices=sim.scenario.OWN_FIX_ATTACKS, default="gnss-drift",
+                   help="the attack on the victims' own fixes (default gnss-drift)")
+    p.add_argument("--fractions", type=_fractions, default=[0.0, 0.1, 0.2, 0.3],
+                   help="victim fractions (default 0,0.1,0.2,0.3)")
+    p.add_argument("--presets", default="paper,default",
+                   help="comma-separated presets (default paper,default)")
+    p.set_defaults(handler=cmd_own_fix)
 
 
 def _add_replay(sub) -> None:
@@ -350,6 +359,27 @@ def cmd_compare(args, out: Path) -> list[Path]:
         print(table.drop(columns="meaning").to_string(index=False,
                                                       float_format=lambda v: f"{v:.3f}"))
     return [write_table(table, out / "compare", args.tables)]
+
+
+def cmd_own_fix(args, out: Path) -> list[Path]:
+    from .ownfix import own_fix_sweep
+
+    base = sim.Scenario.load(args.config) if args.config else sim.Scenario.paper()
+    if args.preset:
+        raise UsageError("fg-refine own-fix: use --presets (every preset is a column), not "
+                         "--preset")
+    with _runner(args, base.with_(adversary={"attack": args.attack})) as runner:
+        result = own_fix_sweep(base, args.attack, args.fractions, _names(args.presets),
+                               args.runs, args.seed, _options(args, out, runner),
+                               _progress(args, "own-fix"))
+    written = [write_table(result.table, out / "own_fix_sweep", args.tables),
+               write_table(result.runs, out / "own_fix_runs", args.tables),
+               write_table(result.epochs, out / "own_fix_epochs", args.tables)]
+    if not args.quiet:
+        print(result.table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    written.append(save_figure(fg.own_fix_figure(result.epochs), out / f"own_fix.{args.format}",
+                               args.format))
+    return written
 
 
 def _write_replay(args, out: Path, result) -> list[Path]:

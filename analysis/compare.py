@@ -21,6 +21,7 @@ from .experiments import (
     _sweep_plan,
     run_seeds,
 )
+from .ownfix import own_fix_measures
 
 __all__ = ["compare", "compare_presets", "COMPARE_METRICS"]
 
@@ -50,20 +51,33 @@ COMPARE_METRICS = {
     "attack_50pct_m": "the same with 50 % attackers",
     "attack_40pct_ratio": "40 % over 0 %",
     "attack_50pct_ratio": "50 % over 0 %",
+    "own_fix_victim_final_m": "own fix spoofed (gnss-drift, 30 % victims): victims' final error",
+    "own_fix_victim_fix_final_m": "the same: the victims' spoofed fix's final error",
+    "own_fix_honest_final_m": "the same: the other honest UAVs' final error",
+    "own_fix_detected_pct": "the same: victims whose node raised own_fix_suspect",
+    "own_fix_false_alarm_pct": "the same: other honest UAV-epochs after cold start flagged",
 }
+
+#: The own-fix row block: this attack, at this share of victims.
+OWN_FIX_ATTACK, OWN_FIX_FRACTION = "gnss-drift", 0.3
 
 
 def _variant_plans(scenario: sim.Scenario, runs: int, seed: int, attack: str) -> list[_Plan]:
-    """The work behind one column: the ensemble's tidy rows, the cold-start cohort and the
-    sweep at 0 / 40 / 50 % of ``attack``."""
+    """The work behind one column: the ensemble's tidy rows, the cold-start cohort, the sweep
+    at 0 / 40 / 50 % of ``attack`` and the own-fix block (OWN_FIX_ATTACK at OWN_FIX_FRACTION)."""
     attacked = scenario.with_(adversary={"attack": attack})
     rows = _Plan("rows", [("rows", scenario)], run_seeds(seed, runs), "rows",
                  lambda parts: parts["rows"])
+    own = scenario.with_(adversary={"attack": OWN_FIX_ATTACK, "fraction": OWN_FIX_FRACTION})
+    w, fx = scenario.world, scenario.fixes
+    own_fix = _Plan("own_fix", [("own_fix", own)], run_seeds(seed, runs), "own_fix",
+                    lambda parts: own_fix_measures(parts["own_fix"], w.n_uavs, w.epochs,
+                                                   fx.cold_epochs)[0])
     return [rows, _cold_start_plan(scenario, runs, seed),
-            _sweep_plan(attacked, runs, seed, [0.0, 0.4, 0.5])]
+            _sweep_plan(attacked, runs, seed, [0.0, 0.4, 0.5]), own_fix]
 
 
-def _variant_measures(rows: pd.DataFrame, cohort, sweep_result) -> dict[str, float]:
+def _variant_measures(rows: pd.DataFrame, cohort, sweep_result, own_fix) -> dict[str, float]:
     per = m.honest_epoch_means(rows).groupby("epoch")[["local_err", "refined_err"]].mean()
     cold, post = per.loc[:9], per.loc[10:]
     anees = m.anees_by_epoch(rows)
@@ -99,6 +113,9 @@ def _variant_measures(rows: pd.DataFrame, cohort, sweep_result) -> dict[str, flo
         "attack_50pct_m": trust.loc[0.5],
         "attack_40pct_ratio": trust.loc[0.4] / trust.loc[0.0],
         "attack_50pct_ratio": trust.loc[0.5] / trust.loc[0.0],
+        **{f"own_fix_{k}": own_fix[k] for k in ("victim_final_m", "victim_fix_final_m",
+                                                "honest_final_m", "detected_pct",
+                                                "false_alarm_pct")},
     }
 
 
@@ -116,7 +133,7 @@ def compare(variants: Mapping[str, sim.Scenario], runs: int = 100, seed: int = 0
              for plan in _variant_plans(scenario, runs, seed, attack)]
     results = _execute(plans, options, progress)
     for k, name in enumerate(variants):
-        values = _variant_measures(*results[3 * k:3 * k + 3])
+        values = _variant_measures(*results[4 * k:4 * k + 4])
         table[name] = [float(values[key]) if np.isfinite(values[key]) else np.nan
                        for key in COMPARE_METRICS]
     return table

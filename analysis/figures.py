@@ -20,6 +20,8 @@ __all__ = [
     "ensemble_figure",
     "sweep_figure",
     "cold_start_figure",
+    "plot_own_fix",
+    "own_fix_figure",
 ]
 
 LOCAL = "tab:orange"
@@ -153,3 +155,34 @@ def cold_start_figure(epochs_df: pd.DataFrame, runs_df: pd.DataFrame,
     ax1.set_title("Cold-start cohort")
     ax2.set_title("Recovery epoch")
     return fig
+
+
+def plot_own_fix(ax, epochs_df: pd.DataFrame, fraction: float) -> None:
+    """The own-fix experiment at one victim ``fraction``: per preset the victims' mean refined
+    error over epochs (solid) and the other honest UAVs' (dotted); the victims' spoofed fix
+    (dashed, black), which is what they would have without cooperation."""
+    at = epochs_df[np.isclose(epochs_df["fraction"], fraction)]
+    if at.empty:
+        raise FgRefineError(f"fraction {fraction} is not in these rows")
+    for k, (preset, group) in enumerate(at.groupby("preset", sort=False)):
+        color = f"C{k}"
+        ax.plot(group["epoch"], group["victim_refined_m"], color=color,
+                label=f"{preset}: victims")
+        ax.plot(group["epoch"], group["honest_refined_m"], color=color, linestyle=":",
+                label=f"{preset}: other honest UAVs")
+    first = at[at["preset"] == at["preset"].iloc[0]]
+    if first["victim_fix_m"].notna().any():
+        ax.plot(first["epoch"], first["victim_fix_m"], color="k", linestyle="--",
+                label="victims' own fix")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("mean 3D error (m)")
+    ax.legend(fontsize=8)
+
+
+def own_fix_figure(epochs_df: pd.DataFrame, fraction: float | None = None) -> Figure:
+    """:func:`plot_own_fix` at ``fraction`` (default: the largest)."""
+    if fraction is None:
+        fraction = float(epochs_df["fraction"].max())
+    attack = str(epochs_df["attack"].iloc[0])
+    return _one_axes_figure(lambda ax, df: plot_own_fix(ax, df, fraction), epochs_df,
+                            f"{attack}: {fraction:.0%} of the UAVs are victims")

@@ -19,7 +19,8 @@ from .errors import FgRefineError
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
            "FLAG_RULES", "WEIGHT_RULES", "FUSIONS", "MOTION_MODELS", "RefineConfig", "TrustConfig",
-           "NodeConfig", "Static", "RandomWalk", "ConstantVelocity", "MotionModel"]
+           "NodeConfig", "IntegrityConfig", "Static", "RandomWalk", "ConstantVelocity",
+           "MotionModel"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849,
@@ -279,6 +280,50 @@ class TrustConfig(_Validated):
 
 
 @dataclass(frozen=True)
+class IntegrityConfig(_Validated):
+    """Own-fix integrity (fg_refine.integrity): a test of the UAV's fix against its ranges.
+
+    Fields
+    ------
+    enabled : False (published): the fix is believed as reported.
+    window_epochs : W, the epochs of range residuals the test pools (>= 1): a spoofer's offset
+        must persist this long to be estimated in full; the issue's detection target is 5.
+    false_alarm : alpha in (0, 1), the test's chance per epoch of calling an honest fix suspect
+        if the residuals were independent and Gaussian: the limit is the chi-square (3 dof)
+        quantile 1 - alpha.
+    huber_k : the corner (sigmas, > 0) of the Huber weights that keep one lying neighbour
+        from moving the fit (the 95 %-efficiency constant 1.345).
+    neighbour_speed_mps : the RMS speed per axis (m/s, >= 0) at which a neighbour moves between
+        writing its message and the range: its reported covariance grows by (speed age)^2 I.
+        A platform figure, not a fitted one: a velocity spread evenly within the published
+        platform's limit of 3 m/s per axis has an RMS of 3 / sqrt(3) = 1.73 m/s.
+    """
+
+    enabled: bool = True
+    window_epochs: int = 6
+    false_alarm: float = 1e-5
+    huber_k: float = 1.345
+    neighbour_speed_mps: float = 1.73
+
+    def __post_init__(self) -> None:
+        v.boolean("IntegrityConfig.enabled", self.enabled)
+        v.integer("IntegrityConfig.window_epochs", self.window_epochs, low=1)
+        v.real("IntegrityConfig.false_alarm", self.false_alarm, low=0.0, high=1.0, low_open=True,
+               high_open=True)
+        v.real("IntegrityConfig.huber_k", self.huber_k, low=0.0, low_open=True)
+        v.real("IntegrityConfig.neighbour_speed_mps", self.neighbour_speed_mps, low=0.0)
+        if not self.enabled:
+            self._refuse_inert({name: "the test is off (enabled=False)" for name in
+                                ("window_epochs", "false_alarm", "huber_k",
+                                 "neighbour_speed_mps")})
+
+    @classmethod
+    def disabled(cls) -> IntegrityConfig:
+        """No test: the fix is believed as it reports itself (the published node)."""
+        return cls(enabled=False)
+
+
+@dataclass(frozen=True)
 class Static(_Validated):
     """The published motion model: none. A fix is the prior as it is; a missing fix gives the
     previous refined state with its covariance times ``gamma_loss`` (>= 1)."""
@@ -380,10 +425,12 @@ class NodeConfig(_Validated):
     no_neighbour_rule: str = "prior"
     select_unflagged: bool = True
     neighbour_speed_mps: float = 10.0
+    integrity: IntegrityConfig = field(default_factory=IntegrityConfig)
 
     def __post_init__(self) -> None:
         v.instance("NodeConfig.refine", self.refine, RefineConfig)
         v.instance("NodeConfig.trust", self.trust, TrustConfig)
+        v.instance("NodeConfig.integrity", self.integrity, IntegrityConfig)
         if not isinstance(self.motion, Static | RandomWalk | ConstantVelocity):
             raise FgRefineError("NodeConfig.motion must be Static(), RandomWalk() or "
                                 f"ConstantVelocity(), got {self.motion!r}")
@@ -401,16 +448,23 @@ class NodeConfig(_Validated):
             raise FgRefineError("NodeConfig.no_neighbour_rule='fix_or_previous' does not go with "
                                 "ConstantVelocity (its filtered state would disagree with what "
                                 "the node reports); use 'prior', or another motion model")
-        if not self.reads_reported_covariance:
-            self._refuse_inert({"neighbour_speed_mps": "reported covariances are read only by "
-                                "neighbour_uncertainty='inflate' or residual_scale='full'"},
+        if not self._weighs_reports:
+            self._refuse_inert({"neighbour_speed_mps": "the refinement and trust read reported "
+                                "covariances only with neighbour_uncertainty='inflate' or "
+                                "residual_scale='full'"},
                                {"neighbour_speed_mps": 0.0})
 
     @property
-    def reads_reported_covariance(self) -> bool:
-        """Whether the covariances that neighbours broadcast change anything."""
+    def _weighs_reports(self) -> bool:
+        """Whether the refinement or trust read the covariances neighbours report."""
         return (self.refine.neighbour_uncertainty == "inflate"
                 or (self.trust.enabled and self.trust.residual_scale == "full"))
+
+    @property
+    def reads_reported_covariance(self) -> bool:
+        """Whether the covariances that neighbours broadcast change anything (the refinement,
+        trust or the own-fix integrity test read them)."""
+        return self._weighs_reports or self.integrity.enabled
 
     @classmethod
     def paper(cls) -> NodeConfig:
@@ -422,4 +476,4 @@ class NodeConfig(_Validated):
                    motion=Static(gamma_loss=200.0), gamma_boot=50.0, sigma_max_m2=math.inf,
                    max_age_s=1.5, max_neighbours=6, min_quality=0.0,
                    no_neighbour_rule="fix_or_previous", select_unflagged=False,
-                   neighbour_speed_mps=0.0)
+                   neighbour_speed_mps=0.0, integrity=IntegrityConfig.disabled())

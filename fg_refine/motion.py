@@ -24,7 +24,17 @@ P_pp m^2, P_pv m^2/s, P_vv m^2/s^2). Per epoch of dt seconds:
                    G = P_xp P_pp^-1,  x <- x + G (p^ - x_p),  P <- P - G (P_pp - Sigma^) G^T,
                which leaves the position block equal to Sigma^.
 
-Every function works on one state ((6,), (6, 6)) or on a batch ((B, 6), (B, 6, 6)).
+With own-fix integrity (fg_refine.integrity) the state carries a third block, b (m): the error of
+the fix that the receiver does not report, x = (p, v, b) with a 9 x 9 covariance. While the fix
+is trusted b = 0 with P_bb = 0 and nothing changes. While the fix is suspect b is open: it starts
+at 0 with the integrity test's uncertainty about it (fg_refine.node), walks by (a_b dt^2)^2 I
+per epoch (``bias_accel``, the motion model's sigma_a: a spoofer that pulls the fix more
+abruptly than the UAV can accelerate is seen by the motion model anyway), and the fix measures
+p + b (H = [I 0 I]). The fix then carries how the UAV moved (its increments), the ranges say
+where it is, and b is their difference.
+
+Every function works on one state ((6,), (6, 6)) or on a batch ((B, 6), (B, 6, 6)), and on the
+9-dimensional state alike.
 """
 
 from __future__ import annotations
@@ -38,6 +48,7 @@ __all__ = ["initial_motion", "predict", "update", "condition_on_position", "carr
 
 _P = slice(0, 3)
 _V = slice(3, 6)
+_B = slice(6, 9)
 
 
 def _sym(a: np.ndarray) -> np.ndarray:
@@ -56,32 +67,46 @@ def initial_motion(position, covariance, speed_sigma_mps: float):
     return x, p6
 
 
-def predict(x, p6, dt_s: float, accel_sigma_mps2: float):
-    """(F x, F P F^T + Q) for an epoch of ``dt_s`` seconds (see the module docstring)."""
+def predict(x, p6, dt_s: float, accel_sigma_mps2: float, bias_accel=None):
+    """(F x, F P F^T + Q) for an epoch of ``dt_s`` seconds (see the module docstring).
+    ``bias_accel`` (B,) m/s^2: the walk a_b of each row's fix-error block, (a_b dt^2)^2 I per
+    epoch (9-dimensional states; 0 for a closed block)."""
     x = np.asarray(x, dtype=float)
     p6 = np.asarray(p6, dtype=float)
-    f = np.eye(6)
+    dim = x.shape[-1]
+    f = np.eye(dim)
     f[_P, _V] = dt_s * np.eye(3)
     a2 = accel_sigma_mps2**2
-    q = np.zeros((6, 6))
+    q = np.zeros((dim, dim))
     q[_P, _P] = a2 * dt_s**4 / 4.0 * np.eye(3)
     q[_P, _V] = q[_V, _P] = a2 * dt_s**3 / 2.0 * np.eye(3)
     q[_V, _V] = a2 * dt_s**2 * np.eye(3)
     x_new = np.einsum("ij,...j->...i", f, x)
-    return x_new, _sym(f @ p6 @ f.T + q)
+    p_new = f @ p6 @ f.T + q
+    if bias_accel is not None:
+        step = np.asarray(bias_accel, dtype=float) * dt_s**2
+        p_new[..., _B, _B] += step[..., None, None] ** 2 * np.eye(3)
+    return x_new, _sym(p_new)
 
 
 def update(x, p6, z, r, block: str = "position"):
     """Kalman update by a measurement z (3,) of the ``position`` or ``velocity`` block with
-    covariance r (3, 3): K = P H^T (H P H^T + R)^-1, x + K (z - H x), P - K H P."""
-    idx = {"position": _P, "velocity": _V}[block]
+    covariance r (3, 3): K = P H^T (H P H^T + R)^-1, x + K (z - H x), P - K H P. ``fix``: a
+    fix, which measures p + b on a 9-dimensional state (p on a 6-dimensional one)."""
     x = np.asarray(x, dtype=float)
     p6 = np.asarray(p6, dtype=float)
-    s = p6[..., idx, idx] + np.asarray(r, dtype=float)
-    cross = p6[..., :, idx]                                    # P H^T, (..., 6, 3)
+    if block == "fix" and x.shape[-1] == 9:
+        cross = p6[..., :, _P] + p6[..., :, _B]                # P H^T, H = [I 0 I]
+        s = cross[..., _P, :] + cross[..., _B, :] + np.asarray(r, dtype=float)
+        predicted = x[..., _P] + x[..., _B]
+    else:
+        idx = {"position": _P, "fix": _P, "velocity": _V}[block]
+        s = p6[..., idx, idx] + np.asarray(r, dtype=float)
+        cross = p6[..., :, idx]                                # P H^T, (..., n, 3)
+        predicted = x[..., idx]
     # K = cross S^-1; S symmetric, so K^T = S^-1 cross^T
     gain = np.swapaxes(np.linalg.solve(s, np.swapaxes(cross, -1, -2)), -1, -2)
-    innov = np.asarray(z, dtype=float) - x[..., idx]
+    innov = np.asarray(z, dtype=float) - predicted
     x_new = x + np.einsum("...ij,...j->...i", gain, innov)
     return x_new, _sym(p6 - gain @ np.swapaxes(cross, -1, -2))
 
@@ -129,14 +154,15 @@ def _walk(position, covariance, dt, speed_mps, velocity, velocity_cov):
 
 
 def carry(model, position, covariance, state6, has_state, fix_available, fix_position,
-          fix_covariance, dt_s, velocity=None, velocity_cov=None):
+          fix_covariance, dt_s, velocity=None, velocity_cov=None, bias_accel=None):
     """This epoch's prior for B rows under ``model`` (the module docstring).
 
     position (B, 3), covariance (B, 3, 3): the previous refined states (rows without one,
     ``has_state`` False, are ignored); state6: the (x, P) of ConstantVelocity, else None;
     fix_available (B,), fix_position (B, 3) and fix_covariance (B, 3, 3) (after Algorithm 2's
     inflation); dt_s the time since the last step (None: the model's default_dt_s); velocity
-    (B, 3) and velocity_cov (B, 3, 3): a measured velocity, or None (Static ignores it).
+    (B, 3) and velocity_cov (B, 3, 3): a measured velocity, or None (Static ignores it);
+    bias_accel (B,): see :func:`predict` (ConstantVelocity with a fix-error block only).
     Returns (prior position, prior covariance, the new state6 or None); rows with neither a fix
     nor a state are NaN.
     """
@@ -160,23 +186,32 @@ def carry(model, position, covariance, state6, has_state, fix_available, fix_pos
         return pos, cov, None
     if not isinstance(model, ConstantVelocity):
         raise TypeError(f"unknown motion model {model!r}")
-    x, p6 = predict(*state6, dt, model.accel_sigma_mps2)
+    x, p6 = predict(*state6, dt, model.accel_sigma_mps2, bias_accel)
     if velocity is not None:
         x, p6 = update(x, p6, velocity, velocity_cov, "velocity")
     x, p6 = x.copy(), p6.copy()
     if fused.size:
         x[fused], p6[fused] = update(x[fused], p6[fused], fix_position[fused],
-                                     fix_covariance[fused], "position")
+                                     fix_covariance[fused], "fix")
     fresh = np.flatnonzero(fix_available & ~has_state)
     if fresh.size:
-        x[fresh], p6[fresh] = initial_motion(fix_position[fresh], fix_covariance[fresh],
-                                             model.speed_sigma_mps)
+        x_new, p_new = initial_motion(fix_position[fresh], fix_covariance[fresh],
+                                      model.speed_sigma_mps)
+        x[fresh], p6[fresh] = 0.0, 0.0
+        x[fresh, :6], p6[fresh, :6, :6] = x_new, p_new
     return x[:, :3].copy(), p6[:, :3, :3].copy(), (x, p6)
 
 
-def start(model, position, covariance):
+def start(model, position, covariance, fix_error: bool = False):
     """The state6 of rows that start at (position, covariance) (ConstantVelocity: velocity 0
-    with the model's speed sigma), or None for the other models."""
-    if isinstance(model, ConstantVelocity):
-        return initial_motion(position, covariance, model.speed_sigma_mps)
-    return None
+    with the model's speed sigma; with ``fix_error`` a closed fix-error block after it, b = 0,
+    P_bb = 0), or None for the other models."""
+    if not isinstance(model, ConstantVelocity):
+        return None
+    x, p6 = initial_motion(position, covariance, model.speed_sigma_mps)
+    if fix_error:
+        x = np.concatenate([x, np.zeros(x.shape[:-1] + (3,))], axis=-1)
+        p9 = np.zeros(p6.shape[:-2] + (9, 9))
+        p9[..., :6, :6] = p6
+        p6 = p9
+    return x, p6

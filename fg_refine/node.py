@@ -33,9 +33,10 @@ from . import _validation as v
 from . import motion
 from .config import NodeConfig
 from .errors import FgRefineError
+from .integrity import FixIntegrity
 from .links import natural_rank, select_columns
 from .multilat import multilaterate_arrays
-from .solver import ENGINES, BatchProblems, refine_problems
+from .solver import ENGINES, BatchProblems, inverse3, refine_problems
 from .trust import TrustTracker, update
 from .types import NeighbourId, Prior, RefinedState, Velocity, check_neighbours
 
@@ -82,7 +83,8 @@ class SwarmStep:
     (B, n) which entered the graph; n_used (B,); iterations (B,), converged (B,), cost (B,) (0
     unless the nodes were made ``with_cost``); checked (B, K) the ids trust checked
     (``selected``, or every fresh candidate with ``select_unflagged``) and checked_flagged (B, K)
-    which of them are flagged."""
+    which of them are flagged; own_fix_suspect (B,) whose fix failed the integrity test this
+    epoch (fg_refine.integrity; always False with the test off) and entered corrected."""
 
     position: np.ndarray
     covariance: np.ndarray
@@ -99,6 +101,7 @@ class SwarmStep:
     cost: np.ndarray
     checked: np.ndarray
     checked_flagged: np.ndarray
+    own_fix_suspect: np.ndarray
 
 
 @dataclass
@@ -113,6 +116,7 @@ class _Selection:
     quality: np.ndarray
     covariance: np.ndarray | None
     reported: np.ndarray | None
+    witness_covariance: np.ndarray | None = None
 
     def take(self, cols: np.ndarray) -> _Selection:
         """Columns ``cols`` (B, n) of every row."""
@@ -120,6 +124,14 @@ class _Selection:
         return _Selection(*(None if a is None else a[rows, cols] for a in (
             self.valid, self.ids, self.position, self.range, self.sigma, self.quality,
             self.covariance, self.reported)))
+
+
+def _aged(cov, reported, age, speed_mps: float):
+    """Reported covariances (B, K, 3, 3) grown by (speed_mps age)^2 I where reported."""
+    if speed_mps == 0.0:
+        return cov
+    grow = np.where(reported, (speed_mps * age) ** 2, 0.0)
+    return cov + grow[..., None, None] * np.eye(3)
 
 
 class SwarmNodes:
@@ -157,7 +169,14 @@ class SwarmNodes:
         self.tracker = tracker if tracker is not None else TrustTracker(config.trust)
         self._last_now: float | None = None
         # (p, v) per row and its 6 x 6 covariance, for ConstantVelocity
-        self.motion6 = motion.start(config.motion, self.position, self.covariance)
+        ic = config.integrity
+        self.motion6 = motion.start(config.motion, self.position, self.covariance, ic.enabled)
+        # rows whose fix is treated as suspect (its error block open)
+        self.fix_suspect = np.zeros(b, dtype=bool)
+        self._flagged = np.full((b, 1), -1, dtype=np.int64)  # ids trust flagged last epoch
+        self.integrity = None if not ic.enabled else FixIntegrity(
+            b, ic.window_epochs, config.max_neighbours, ic.false_alarm,
+            ic.huber_k)
 
     def _dt(self, now: float | None) -> float | None:
         """Seconds since the previous step (None when either is unknown); time may not run
@@ -173,10 +192,12 @@ class SwarmNodes:
         return dt
 
     def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
-                  dt_s: float | None = None, velocity=None, velocity_cov=None):
+                  dt_s: float | None = None, velocity=None, velocity_cov=None,
+                  bias_accel=None):
         """Algorithm 2 for all rows, without changing the nodes: prior mean (B, 3), covariance
         (B, 3, 3), mode codes (B,), and the motion state behind them (or None). ``velocity``
-        (B, 3) m/s and ``velocity_cov`` (B, 3, 3): each row's measured velocity, or None. Rows
+        (B, 3) m/s and ``velocity_cov`` (B, 3, 3): each row's measured velocity, or None;
+        ``bias_accel`` (B,) m/s^2 the walk of each row's fix-error block (fg_refine.motion). Rows
         with neither fix nor state are NaN (see :meth:`step`)."""
         cfg = self.config
         fix_available = np.asarray(fix_available, dtype=bool)
@@ -188,7 +209,7 @@ class SwarmNodes:
         fix_cov = fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None]
         pos, cov, state6 = motion.carry(cfg.motion, self.position, self.covariance, self.motion6,
                                         self.has_state, fix_available, fix_position, fix_cov,
-                                        dt_s, velocity, velocity_cov)
+                                        dt_s, velocity, velocity_cov, bias_accel)
         return pos, cov, mode, state6
 
     def _multilaterate(self, rows, cand: Candidates, now, prior_pos, prior_cov, mode, state6):
@@ -208,7 +229,8 @@ class SwarmNodes:
             cov = MULTILATERATION_INFLATION * found[1]
             prior_pos[r], prior_cov[r], mode[r] = found[0], cov, MODE_CODES["multilateration"]
             self.position[r], self.covariance[r] = found[0], cov
-            started = motion.start(cfg.motion, found[0][None], cov[None])
+            started = motion.start(cfg.motion, found[0][None], cov[None],
+                                   self.integrity is not None)
             if started is not None:
                 state6[0][r], state6[1][r] = started[0][0], started[1][0]
 
@@ -230,13 +252,50 @@ class SwarmNodes:
             cov = cand.covariance[rows, take]
             sel.reported = sel_valid & np.isfinite(cov[..., 0, 0])
             cov = np.where(sel.reported[..., None, None], cov, 0.0)
-            if cfg.neighbour_speed_mps > 0.0 and now is not None:
+            age = np.zeros(cov.shape[:2])
+            if now is not None:
                 stamp = cand.stamp[rows, take]
                 age = np.where(np.isfinite(stamp), np.maximum(now - stamp, 0.0), 0.0)
-                grow = np.where(sel.reported, (cfg.neighbour_speed_mps * age) ** 2, 0.0)
-                cov = cov + grow[..., None, None] * np.eye(3)
-            sel.covariance = cov
+            sel.covariance = _aged(cov, sel.reported, age, cfg.neighbour_speed_mps)
+            if cfg.integrity.enabled:
+                sel.witness_covariance = _aged(cov, sel.reported, age,
+                                               cfg.integrity.neighbour_speed_mps)
         return sel
+
+    def _own_fix_test(self, fix_available, fix_position, fix_covariance, sel: _Selection):
+        """The integrity test of every row's fix (fg_refine.integrity) and the state of its
+        error block: opened at the test's estimate b^ (covariance J^-1) when the test first
+        fails, closed (b = 0, P_b = 0) once the test passes and the block's own estimate is within
+        the test's limit of 0 (b^T P_bb^-1 b). Returns each row's bias walk (m/s^2): the motion
+        model's sigma_a while open, else 0."""
+        # the test hears neighbours that report a covariance and that trust did not flag at
+        # the previous epoch (a flagged one may be the liar)
+        if sel.reported is None:  # nobody reported a covariance: no witness
+            witness = np.zeros(sel.valid.shape, dtype=bool)
+            covariance = np.zeros(sel.valid.shape + (3, 3))
+        else:
+            witness, covariance = sel.reported, sel.witness_covariance
+        witness = witness & ~(sel.ids[:, :, None] == self._flagged[:, None, :]).any(axis=2)
+        failed, _, bias, bias_cov = self.integrity.check(
+            fix_available, np.asarray(fix_position, dtype=float),
+            np.asarray(fix_covariance, dtype=float), witness, sel.ids, sel.position, sel.range,
+            sel.sigma, covariance)
+        if self.motion6 is None:
+            self.fix_suspect = failed & self.has_state
+            return None
+        x, p = self.motion6
+        opening = np.flatnonzero(failed & ~self.fix_suspect & self.has_state)
+        x[opening, 6:], p[opening, 6:, :], p[opening, :, 6:] = 0.0, 0.0, 0.0
+        p[opening, 6:, 6:] = bias_cov[opening] + np.einsum("bi,bj->bij", bias[opening],
+                                                           bias[opening])
+        # close where the test passes and the error block itself no longer tells b from 0
+        was_open = self.fix_suspect & ~failed
+        b_nis = np.einsum("bi,bij,bj->b", x[:, 6:], inverse3(p[:, 6:, 6:], 1e-12), x[:, 6:])
+        closing = np.flatnonzero(was_open & (b_nis < self.integrity.bias_limit))
+        self.fix_suspect = (self.fix_suspect | failed) & self.has_state
+        x[closing, 6:], p[closing, 6:, :], p[closing, :, 6:] = 0.0, 0.0, 0.0
+        self.fix_suspect[closing] = False
+        return np.where(self.fix_suspect, self.config.motion.accel_sigma_mps2, 0.0)
 
     def _refine(self, sel: _Selection, weight, has_nb, prior_pos, prior_cov, fix_available,
                 fix_position, fix_covariance):
@@ -277,18 +336,25 @@ class SwarmNodes:
         cfg = self.config
         fix_available = np.asarray(fix_available, dtype=bool)
         dt = self._dt(now)
+        sel = self._select(cand, now)
+        bias_accel = None
+        if self.integrity is not None:
+            bias_accel = self._own_fix_test(fix_available, fix_position, fix_covariance, sel)
+            if self.motion6 is None:  # no filter to carry the fix's error: drop a suspect fix
+                fix_available = fix_available & ~self.fix_suspect
+                bias_accel = None
         prior_pos, prior_cov, mode, state6 = self.bootstrap(
             fix_available, fix_position, fix_covariance, fix_low_confidence, dt, velocity,
-            velocity_cov)
+            velocity_cov, bias_accel)
         stateless = np.flatnonzero(~fix_available & ~self.has_state)
         if stateless.size:
             self._multilaterate(stateless, cand, now, prior_pos, prior_cov, mode, state6)
-        sel = self._select(cand, now)
         has_nb = sel.valid.any(axis=1)
         # Trust against the fix as reported (not Algorithm 2's inflation, which is a choice to
         # distrust it in the refinement), else the prior of this epoch.
-        ref = np.where(fix_available[:, None], fix_position, prior_pos)
-        ref_cov = np.where(fix_available[:, None, None], fix_covariance, prior_cov)
+        believed = fix_available & ~self.fix_suspect
+        ref = np.where(believed[:, None], fix_position, prior_pos)
+        ref_cov = np.where(believed[:, None, None], fix_covariance, prior_cov)
         rows = np.arange(has_nb.size)[:, None]
         checked = update(self.tracker.store, rows * self.id_space + sel.ids, sel.valid, ref,
                          ref_cov, sel.position, sel.range, sel.sigma, sel.quality,
@@ -303,12 +369,14 @@ class SwarmNodes:
             sel, weight, has_nb, prior_pos, prior_cov, fix_available, fix_position,
             fix_covariance)
         self.position, self.covariance = position, covariance
+        self._flagged = np.where(checked.flagged, checked_ids, -1)
         self.has_state = np.ones(has_nb.size, dtype=bool)
         if state6 is not None:
             self.motion6 = motion.condition_on_position(*state6, position, covariance)
         return SwarmStep(position.copy(), covariance.copy(), mode, prior_pos, prior_cov,
                          sel.ids, weight, flagged, used, used.sum(axis=1), iterations,
-                         converged, cost, checked_ids, checked.flagged)
+                         converged, cost, checked_ids, checked.flagged,
+                         self.fix_suspect.copy())
 
 
 @dataclass(frozen=True)
@@ -323,6 +391,8 @@ class NodeStep:
     selected : ids of the neighbours kept by selection, best link first.
     checked : ids of the neighbours trust checked this epoch (``selected``, or with
         ``select_unflagged`` every fresh message); ``flagged`` is a subset of these.
+    own_fix_suspect : the fix failed the integrity test (fg_refine.integrity) and entered
+        corrected by the bias the ranges show (``prior`` is built on the corrected fix).
     """
 
     state: RefinedState
@@ -332,6 +402,7 @@ class NodeStep:
     mode: str
     selected: tuple[NeighbourId, ...]
     checked: tuple[NeighbourId, ...] = ()
+    own_fix_suspect: bool = False
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -403,7 +474,7 @@ class UavNode:
         if self._core.motion6 is None or not self._core.has_state[0]:
             return None
         x, p6 = self._core.motion6
-        return Velocity(x[0, 3:], p6[0, 3:, 3:])
+        return Velocity(x[0, 3:6], p6[0, 3:6, 3:6])
 
     def bootstrap_prior(self, fix: Prior | None, dt_s: float | None = None,
                         velocity: Velocity | None = None) -> tuple[Prior, str]:
@@ -466,4 +537,5 @@ class UavNode:
                                                           out.checked_flagged[0], strict=True)
                             if f)
         checked = tuple(by_key[int(k)] for k in out.checked[0] if k >= 0)
-        return NodeStep(state, weights, flagged, prior, mode, selected, checked)
+        return NodeStep(state, weights, flagged, prior, mode, selected, checked,
+                        bool(out.own_fix_suspect[0]))

@@ -44,6 +44,8 @@ COLUMNS = {
     "cohort": "member of the cold-start cohort (no fix before fixes.cohort_epochs)",
     "fix_available": "a local fix exists this epoch",
     "own_fix_attacked": "an own-fix attack (gnss-*) spoofs or jams this UAV's fix this epoch",
+    "own_fix_suspect": "the node treats this UAV's own fix as suspect this epoch "
+                       "(fg_refine.integrity; False for malicious UAVs, which run no node)",
     "mode": "how the node's prior was made: fix, low_confidence or loss ('' for malicious)",
     "truth_x": "true position (m)", "truth_y": "", "truth_z": "",
     "local_x": "local fix (m), NaN when missing", "local_y": "", "local_z": "",
@@ -197,7 +199,8 @@ def frame_of(arrays: dict[str, np.ndarray]) -> pd.DataFrame:
     frame = pd.DataFrame({name: arrays[name].reshape(-1) for name in COLUMNS})
     for name in ("run", "seed", "epoch", "uav"):
         frame[name] = frame[name].astype(np.int64)
-    for name in ("honest", "cold", "cohort", "fix_available", "own_fix_attacked"):
+    for name in ("honest", "cold", "cohort", "fix_available", "own_fix_attacked",
+                 "own_fix_suspect"):
         frame[name] = frame[name].astype(bool)
     frame["mode"] = _MODE_NAMES[arrays["mode"].reshape(-1)].astype(str)
     return frame
@@ -263,6 +266,7 @@ class _Columns:
         o["cold"][:] = ep.cold
         o["fix_available"][:] = ep.available
         o["own_fix_attacked"][:] = ep.own_fix_attacked
+        o["own_fix_suspect"][:] = h & step.own_fix_suspect.reshape(r_count, n)
         o["mode"][:] = np.where(h, step.mode.reshape(r_count, n), NO_NODE)
         for axis, c in enumerate("xyz"):
             o[f"truth_{c}"][:] = pos[..., axis]

@@ -272,15 +272,18 @@ _LINK_KEYS = ("max_neighbours", "min_quality", "max_age_s")
 
 def _refine_keys() -> dict[str, tuple[str, str, Any]]:
     """Every [refine] override key -> (part, field, type), generated from fg_refine's configs:
-    RefineConfig fields by name, TrustConfig fields as ``trust_<field>``, NodeConfig fields by
-    name (less the [links] ones), ``motion_model`` (the motion model's kind) and each motion
-    model's parameters by name (less default_dt_s, which is [world] dt_s)."""
+    RefineConfig fields by name, TrustConfig fields as ``trust_<field>``, IntegrityConfig fields
+    as ``integrity_<field>``, NodeConfig fields by name (less the [links] ones),
+    ``motion_model`` (the motion model's kind) and each motion model's parameters by name (less
+    default_dt_s, which is [world] dt_s)."""
     import fg_refine as fr
 
     keys: dict[str, tuple[str, str, Any]] = {}
     for part, klass, prefix, skip in (
             ("refine", fr.RefineConfig, "", ()), ("trust", fr.TrustConfig, "trust_", ("enabled",)),
-            ("node", fr.NodeConfig, "", ("refine", "trust", "motion", *_LINK_KEYS))):
+            ("integrity", fr.IntegrityConfig, "integrity_", ()),
+            ("node", fr.NodeConfig, "", ("refine", "trust", "motion", "integrity",
+                                         *_LINK_KEYS))):
         hints = get_type_hints(klass)
         for f in fields(klass):
             if f.name not in skip:
@@ -329,7 +332,8 @@ def _node_config(self, links: Links, dt_s: float):
     import fg_refine as fr
 
     base = fr.NodeConfig.paper() if self.preset == "paper" else fr.NodeConfig()
-    parts: dict[str, dict[str, Any]] = {"refine": {}, "trust": {}, "node": {}, "motion": {}}
+    parts: dict[str, dict[str, Any]] = {"refine": {}, "trust": {}, "integrity": {}, "node": {},
+                                        "motion": {}}
     for key, (part, name, _) in REFINE_KEYS.items():
         if getattr(self, key) is not None:
             parts[part][name] = getattr(self, key)
@@ -342,6 +346,7 @@ def _node_config(self, links: Links, dt_s: float):
         trust = fr.TrustConfig.disabled(parts["trust"].get("weight_rule",
                                                            base.trust.weight_rule))
     return base.replace(refine=base.refine.replace(**parts["refine"]), trust=trust,
+                        integrity=base.integrity.replace(**parts["integrity"]),
                         motion=_motion(base.motion, parts["motion"], dt_s),
                         max_neighbours=links.max_neighbours, min_quality=links.min_quality,
                         max_age_s=links.max_age_s, **parts["node"])
@@ -369,8 +374,9 @@ _REFINE_DOC = """The estimator every UAV runs: ``preset`` (``paper`` or ``defaul
     gate weight rule). Every other key overrides the preset's value of one fg_refine option; the
     keys are generated from the config dataclasses (``REFINE_KEYS``): RefineConfig fields by
     name (``kernel``, ``fusion``, ...), TrustConfig fields as ``trust_<field>``
-    (``trust_flag_rule``, ``trust_lam``, ...), NodeConfig fields by name (``gamma_boot``,
-    ``select_unflagged``, ...), ``motion_model`` (``static``, ``random_walk`` or
+    (``trust_flag_rule``, ``trust_lam``, ...), IntegrityConfig fields as ``integrity_<field>``
+    (``integrity_enabled``, ``integrity_window_epochs``, ...), NodeConfig fields by name
+    (``gamma_boot``, ``select_unflagged``, ...), ``motion_model`` (``static``, ``random_walk`` or
     ``constant_velocity``) and the motion model's parameters (``gamma_loss``,
     ``process_speed_mps``, ``loss_speed_mps``, ``speed_sigma_mps``, ``accel_sigma_mps2``).
     A key left out takes the preset's value; a value fg_refine refuses (out of range, or a knob
