@@ -412,6 +412,9 @@ class NodeConfig(_Validated):
         message: for the correlation of its filtered error with the reports heard before, and
         as a floor under what it claims. The default's 10 m/s was set by measurement
         (docs/methods.md). Only read where reported covariances are (``inflate`` or ``full``).
+    integrity : the own-fix integrity test (:class:`IntegrityConfig`; the default's is on, the
+        published node's off). With ConstantVelocity a suspect fix is carried with an error
+        state; with the other motion models it is dropped while suspect.
     """
 
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(unreported_variance_m2=100.0))

@@ -1,31 +1,41 @@
 """Own-fix integrity: is this UAV's own fix consistent with the ranges it measures?
 
 Model. The fix is z = p + b + n: p the true position, n ~ N(0, Sigma_z) the noise the receiver
-reports, and b an error it does not report. An honest receiver has b = 0 (H0); a spoofed or
-jumped one has b != 0 (H1), taken as constant over the last W epochs. A range d_j to neighbour j,
-whose broadcast position is p_j with covariance Sigma_j, compared at the fix:
+reports (white from epoch to epoch), and b an error it does not report. An honest receiver has
+b = 0 (H0); a spoofed or jumped one has b != 0 (H1), taken as constant over a window. A range d_j
+to neighbour j, whose broadcast position is p_j = p_j,true + e_j with reported covariance
+Sigma_j (grown by the neighbour's motion since it wrote the message,
+IntegrityConfig.neighbour_speed_mps), taken at the fix:
 
-    r_j = ||z - p_j|| - d_j  ~=  u_j^T b + e_j,    u_j = (z - p_j) / ||z - p_j||,
-    var(e_j) = sigma_j^2 + u_j^T (Sigma_z + Sigma_j) u_j,
+    r_j = ||z - p_j|| - d_j - c_j  ~=  u_j^T b + u_j^T n - u_j^T e_j + w_j,
+    u_j = (z - p_j) / ||z - p_j||,   c_j = tr(P_j S_j) / (2 ||z - p_j||),   P_j = I - u_j u_j^T,
 
-to first order (the ranges do not move with the fix; the fix's own noise and the neighbour's
-error enter through the line of sight). Over the window, b is the robust (Huber, iteratively
-reweighted) least-squares fit
+where S_j = Sigma_z + Sigma_j and c_j centres the second-order term (a point off by a random
+e lies on average |e_perp|^2 / (2 d) further away; its variance tr((P S)^2) / (2 d^2) joins the
+range noise w_j ~ N(0, sigma_j^2)). The residuals of one window are correlated: n is shared by
+the ranges of one epoch, e_j by all ranges to neighbour j (a filtered state, constant over the
+window). With that covariance C (fg_refine.integrity.FixIntegrity._entries), b is the
+generalised least-squares fit, Huber-reweighted so that one bad range cannot move it,
 
-    b^ = J^-1 g,   J = sum h_k u_k u_k^T / var_k,   g = sum h_k u_k r_k / var_k,
+    b^ = J^-1 U^T C^-1 r,   J = U^T C^-1 U,   T = b^T J b,
 
-and the test is the Wald statistic T = b^T J b: chi-square with rank(J) <= 3 degrees of freedom
-under H0 (fewer where the lines of sight span fewer directions; the 3-dof threshold is then
-conservative). The fix is suspect while T > chi2_3(1 - alpha). Because the residuals are taken at
-the fix itself, not at the node's state, the test does not weaken when the state has followed a
-slow drift, and it clears by itself when the fix is consistent again.
+chi-square with rank(J) <= 3 dof under H0 (the 3-dof limit is conservative where the lines of
+sight span fewer directions). The fix is suspect when, for a bias that began 2 epochs ago (a
+jump) or one that spans the window (a drift), T > chi2_3(1 - alpha) AND the corrected fix
+explains the ranges: what the fit leaves, r(b)^T C^-1 r(b) at z - b^ (after two Gauss-Newton
+steps on the ranges, for offsets too large for the linear model), is within chi2(1 - alpha) of
+max(m - 3, 1) dof for m ranges. A liar's fresh lies are not one constant bias, so they fail it.
 
-Response: a suspect fix enters the node corrected, z - b^, with covariance Sigma_z + J^-1: it
-keeps its information only where the ranges have measured its error, and none where they are
-silent (J's null space; J is regularised by 1 / MAX_BIAS_VARIANCE_M2). The trust test then uses
-the corrected fix, so honest neighbours are not flagged because the fix lies.
+Witnesses. Only ranges to neighbours that report a covariance, that trust did not flag at the
+previous epoch, and whose broadcasts move like a UAV: each step between consecutive epochs'
+positions within chi2_3(1 - alpha) of the two reported covariances, and at least one such
+step seen (a neighbour heard once is not checked yet). A spoofer that redraws its lie every
+epoch testifies to nothing.
 
-Messages without a reported covariance are not used: the test cannot weigh them.
+Because the residuals are taken at the fix itself, not at the node's state, the test does not
+weaken when the state has followed a slow drift, and it clears by itself when the fix is
+consistent again. What the node does with a suspect fix (the fix-error block of the
+constant-velocity filter) is in fg_refine.node and fg_refine.motion.
 """
 
 from __future__ import annotations
@@ -41,7 +51,7 @@ __all__ = ["FixIntegrity", "chi2_cdf", "chi2_quantile"]
 #: The variance (m^2) that stands for "no information" in J's null space (a 10 km sigma).
 MAX_BIAS_VARIANCE_M2 = 1e8
 #: Iterations of the reweighted least squares (Huber weights at the previous fit).
-IRLS_ITERATIONS = 3
+IRLS_ITERATIONS = 2
 #: Gauss-Newton steps on the ranges at the corrected fix, for the fit's leftover.
 NONLINEAR_STEPS = 2
 
@@ -150,14 +160,22 @@ class FixIntegrity:
         sigma_j^2 on the diagonal, the fix's noise u_i^T Sigma_z u_k between ranges of one
         epoch (it is white across epochs), and a neighbour's error u_i^T Sigma_j u_k between
         ranges to one neighbour (its filtered state: constant over the window)."""
-        b_rows, w_max, _ = self.ok.shape
+        w_max = self.ok.shape[1]
         row, slot, col = np.nonzero(self.ok)
         keep = self._steady(row, slot, col)
         row, slot, col = row[keep], slot[keep], col[keep]
-        count = np.bincount(row, minlength=b_rows)
+        # only rows with two ranges or more can be tested: the others are left out
+        count = np.bincount(row, minlength=self.ok.shape[0])
+        tested = np.flatnonzero(count >= 2)
+        keep = count[row] >= 2
+        row, slot, col = row[keep], slot[keep], col[keep]
+        slot_row = row
+        row = np.searchsorted(tested, row)
+        b_rows = tested.size
+        count = count[tested]
         m = max(int(count.max()) if count.size else 0, 1)
         at = np.arange(row.size) - np.concatenate([[0], np.cumsum(count)[:-1]])[row]
-        offset = self.offset[row, slot, col]
+        offset = self.offset[slot_row, slot, col]
         dist = np.linalg.norm(offset, axis=1)
         u = np.zeros((b_rows, m, 3))
         r = np.zeros((b_rows, m))
@@ -174,29 +192,30 @@ class FixIntegrity:
         # fix's noise and the neighbour's error alike; the residual is centred on it
         # (and it varies: var |e_perp|^2 / (2 dist) = tr((P S)^2) / (2 dist^2), P = I - u u^T,
         # added to the range's own variance)
-        spread = self.fix_cov[row, slot] + self.nb_cov[row, slot, col]
+        spread = self.fix_cov[slot_row, slot] + self.nb_cov[slot_row, slot, col]
         perp = np.eye(3) - unit[:, :, None] * unit[:, None, :]
         ps = perp @ spread
         excess = np.trace(ps, axis1=1, axis2=2) / (2.0 * dist)
         reach = np.zeros((b_rows, m))
-        reach[row, at] = self.range[row, slot, col] + excess
+        reach[row, at] = self.range[slot_row, slot, col] + excess
         r[row, at] = dist - reach[row, at]
         age[row, at] = (self._slot - 1 - slot) % w_max
-        ids[row, at] = self.ids[row, slot, col]
-        fix_cov[row, at] = self.fix_cov[row, slot]
-        nb_cov[row, at] = self.nb_cov[row, slot, col]
-        white[row, at] = (self.white[row, slot, col]
+        ids[row, at] = self.ids[slot_row, slot, col]
+        fix_cov[row, at] = self.fix_cov[slot_row, slot]
+        nb_cov[row, at] = self.nb_cov[slot_row, slot, col]
+        white[row, at] = (self.white[slot_row, slot, col]
                           + np.einsum("eij,eji->e", ps, ps) / (2.0 * dist**2))
-        us_fix = np.einsum("bmi,bmij->bmj", u, fix_cov)
-        us_nb = np.einsum("bmi,bmij->bmj", u, nb_cov)
+        ut = np.swapaxes(u, 1, 2)
+        us_fix = np.matmul(u[:, :, None, :], fix_cov)[:, :, 0, :]  # u_i^T Sigma_z,i
+        us_nb = np.matmul(u[:, :, None, :], nb_cov)[:, :, 0, :]
         same_epoch = (age[:, :, None] == age[:, None, :]) & (age[:, :, None] >= 0)
         same_nb = (ids[:, :, None] == ids[:, None, :]) & (ids[:, :, None] >= 0)
-        cov = (np.where(same_epoch, np.einsum("bmj,bnj->bmn", us_fix, u), 0.0)
-               + np.where(same_nb, 0.5 * (np.einsum("bmj,bnj->bmn", us_nb, u)
-                                           + np.einsum("bnj,bmj->bmn", us_nb, u)), 0.0))
+        nb_part = np.matmul(us_nb, ut)
+        cov = (np.where(same_epoch, np.matmul(us_fix, ut), 0.0)
+               + np.where(same_nb, 0.5 * (nb_part + np.swapaxes(nb_part, 1, 2)), 0.0))
         idx = np.arange(m)
         cov[:, idx, idx] += white
-        return u, r, age, cov, (offsets, reach)
+        return tested, u, r, age, cov, (offsets, reach)
 
     def _window_fit(self, u, r, use, cov, geometry):
         """:meth:`_gls` of the rows with two or more ranges in ``use``, packed to the most
@@ -234,21 +253,24 @@ class FixIntegrity:
         sigma = np.sqrt(plain[:, idx, idx])
         rhs = np.concatenate([u, r[..., None]], axis=2)
         c = plain
-        for _ in range(IRLS_ITERATIONS):
-            sol = np.linalg.solve(c, rhs)
-            j = np.einsum("bmi,bmj->bij", u, sol[..., :3])
+        inv = np.linalg.inv(plain)  # C^-1, used for every plain solve below
+        sol = np.matmul(inv, rhs)
+        j_plain = np.matmul(np.swapaxes(u, 1, 2), sol[..., :3])
+        j = j_plain
+        for it in range(IRLS_ITERATIONS):
+            if it:
+                sol = np.linalg.solve(c, rhs)
+                j = np.matmul(np.swapaxes(u, 1, 2), sol[..., :3])
             bias = np.einsum("bij,bj->bi", inverse3(j, 1.0 / MAX_BIAS_VARIANCE_M2),
                              np.einsum("bmi,bm->bi", u, sol[..., 3]))
             z = np.abs(r - np.einsum("bmi,bi->bm", u, bias)) / sigma
             c = plain.copy()
             c[:, idx, idx] /= np.minimum(1.0, self.huber_k / np.maximum(z, 1e-300))
-        sol = np.linalg.solve(plain, u)
-        j = np.einsum("bmi,bmj->bij", u, sol)
-        stat = np.einsum("bi,bij,bj->b", bias, j, bias)
-        return bias, j, stat, self._leftover(bias, u, use, plain, *geometry)
+        stat = np.einsum("bi,bij,bj->b", bias, j_plain, bias)
+        return bias, j_plain, stat, self._leftover(bias, use, inv, *geometry)
 
     @staticmethod
-    def _leftover(bias, u, use, plain, offsets, reach):
+    def _leftover(bias, use, inv, offsets, reach):
         """What the fit leaves, r(b)^T C^-1 r(b), with r(b) = ||z - b - p_j|| - d_j (centred)
         the ranges at the corrected fix: the smaller of its value at the linear b^ and after up
         to NONLINEAR_STEPS Gauss-Newton steps from there (r(b + delta) ~= r(b) - u(b)^T delta),
@@ -260,14 +282,13 @@ class FixIntegrity:
             diff = offsets - b[:, None, :]
             dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-9)
             res = np.where(use, dist - reach, 0.0)
-            sol = np.linalg.solve(plain, res[..., None])[..., 0]
-            return np.einsum("bm,bm->b", res, sol), res, np.where(
+            return np.einsum("bm,bmn,bn->b", res, inv, res), res, np.where(
                 use[..., None], diff / dist[..., None], 0.0)
 
         best, res, grad_u = at(bias)
         for _ in range(NONLINEAR_STEPS):
-            sol = np.linalg.solve(plain, np.concatenate([grad_u, res[..., None]], axis=2))
-            j = np.einsum("bmi,bmj->bij", grad_u, sol[..., :3])
+            sol = np.matmul(inv, np.concatenate([grad_u, res[..., None]], axis=2))
+            j = np.matmul(np.swapaxes(grad_u, 1, 2), sol[..., :3])
             step = np.einsum("bij,bj->bi", inverse3(j, 1.0 / MAX_BIAS_VARIANCE_M2),
                              np.einsum("bmi,bm->bi", grad_u, sol[..., 3]))
             trial, trial_res, trial_u = at(bias + step)
@@ -287,9 +308,9 @@ class FixIntegrity:
         (B, 3), its covariance J^-1 (B, 3, 3) and T / limit (B,) of the window that exceeds
         its limit the most (0 where none passes)."""
         b_rows, w_max, _ = self.ok.shape
-        u, r, age, cov, geometry = self._entries()
-        best = np.zeros(b_rows)
-        bias, info = np.zeros((b_rows, 3)), np.zeros((b_rows, 3, 3))
+        tested, u, r, age, cov, geometry = self._entries()
+        best = np.zeros(tested.size)
+        bias, info = np.zeros((tested.size, 3)), np.zeros((tested.size, 3, 3))
         for w in sorted({min(2, w_max), w_max}):
             b_w, j_w, t_w, left, count = self._window_fit(u, r, (age >= 0) & (age < w), cov,
                                                           geometry)
@@ -299,7 +320,10 @@ class FixIntegrity:
             best = np.where(better, score, best)
             bias = np.where(better[:, None], b_w, bias)
             info = np.where(better[:, None, None], j_w, info)
-        return bias, inverse3(info, 1.0 / MAX_BIAS_VARIANCE_M2), best
+        out = np.zeros(b_rows), np.zeros((b_rows, 3)), np.zeros((b_rows, 3, 3))
+        out[0][tested], out[1][tested] = best, bias
+        out[2][tested] = inverse3(info, 1.0 / MAX_BIAS_VARIANCE_M2)
+        return out[1], out[2], out[0]
 
     def check(self, available, fix, fix_cov, valid, ids, position, rng, sigma, covariance):
         """Record this epoch and test: (suspect (B,), T (B,), b^ (B, 3) and its covariance

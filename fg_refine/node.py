@@ -5,6 +5,12 @@ what must persist between epochs: the last refined state (and velocity), and the
 
 One epoch, per UAV:
 
+0. Own-fix integrity (``NodeConfig.integrity``, fg_refine.integrity): the fix is tested against
+   the ranges of the last epochs. While it is suspect, the constant-velocity filter carries its
+   error as a state (the fix then measures position plus that error: its increments still
+   count, its absolute level does not), or, with another motion model, the fix is dropped; trust
+   then checks against the prior, not the fix, so honest neighbours are not flagged because the
+   fix lies. ``own_fix_suspect`` reports it.
 1. Prior (Algorithm 2, :func:`fg_refine.motion.carry`). A fix marked low-confidence (by its
    stack, or trace(Sigma~) > Sigma_max) is inflated by gamma_boot; the motion model then carries
    the previous state to now and fuses the fix with it (or stands in for a missing one). No fix
@@ -12,9 +18,10 @@ One epoch, per UAV:
    well-spread neighbours, its covariance times MULTILATERATION_INFLATION.
 2. Selection (fg_refine.links): drop messages older than Delta_max and links below the minimum
    quality, keep the top n by quality q_ij. A reported covariance is grown by the message's age.
-3. Trust (Algorithm 3, fg_refine.trust) against p_ref = the fix as reported if there is one,
-   else the prior of step 1: omega_ij and F_i(t). With ``select_unflagged`` steps 2 and 3 swap:
-   trust checks every fresh message, then the top n go to unflagged neighbours first.
+3. Trust (Algorithm 3, fg_refine.trust) against p_ref = the fix as reported if there is one
+   (and it is not suspect), else the prior of step 1: omega_ij and F_i(t). With
+   ``select_unflagged`` steps 2 and 3 swap: trust checks every fresh message, then the top n
+   go to unflagged neighbours first.
 4. Refinement (Algorithm 1, fg_refine.solver) of the UAVs that kept a neighbour, by the
    ``batch`` (numpy) or ``gtsam`` engine; the others keep their prior (or, by the published
    rule, the raw fix or the previous state). With ConstantVelocity the refined position then
@@ -264,10 +271,13 @@ class SwarmNodes:
 
     def _own_fix_test(self, fix_available, fix_position, fix_covariance, sel: _Selection):
         """The integrity test of every row's fix (fg_refine.integrity) and the state of its
-        error block: opened at the test's estimate b^ (covariance J^-1) when the test first
-        fails, closed (b = 0, P_b = 0) once the test passes and the block's own estimate is within
-        the test's limit of 0 (b^T P_bb^-1 b). Returns each row's bias walk (m/s^2): the motion
-        model's sigma_a while open, else 0."""
+        error block in the constant-velocity filter. Opened when the test first fails: b = 0
+        with covariance J^-1 + b^ b^T (the test's uncertainty and its estimate's size, so
+        that a false alarm moves nothing and a true bias is free to take what the fix says),
+        uncorrelated with (p, v). Closed (b = 0, P_b = 0) once the test passes and the block's
+        own estimate is within the test's limit of 0 (b^T P_bb^-1 b). Returns each row's bias
+        walk (m/s^2): the motion model's sigma_a while open, else 0. Without that filter
+        (Static, RandomWalk) a suspect fix is dropped instead (:meth:`step`)."""
         # the test hears neighbours that report a covariance and that trust did not flag at
         # the previous epoch (a flagged one may be the liar)
         if sel.reported is None:  # nobody reported a covariance: no witness
