@@ -274,9 +274,11 @@ class SwarmNodes:
         error block in the constant-velocity filter. Opened when the test first fails: b = 0
         with covariance J^-1 + b^ b^T (the test's uncertainty and its estimate's size, so
         that a false alarm moves nothing and a true bias is free to take what the fix says),
-        uncorrelated with (p, v). Closed (b = 0, P_b = 0) once the test passes and the block's
-        own estimate is within the test's limit of 0 (b^T P_bb^-1 b). Returns each row's bias
-        walk (m/s^2): the motion model's sigma_a while open, else 0. Without that filter
+        uncorrelated with (p, v); trust forgets what it learnt of the row's neighbours (its
+        flags were raised against the lying fix). Closed (b = 0, P_b = 0) once the test passes
+        and the block's own estimate is within the test's limit of 0 (b^T P_bb^-1 b). Returns
+        each row's bias walk (m/s^2): the motion model's sigma_a while open, else 0. Without
+        that filter
         (Static, RandomWalk) a suspect fix is dropped instead (:meth:`step`)."""
         # the test hears neighbours that report a covariance and that trust did not flag at
         # the previous epoch (a flagged one may be the liar)
@@ -290,14 +292,16 @@ class SwarmNodes:
             fix_available, np.asarray(fix_position, dtype=float),
             np.asarray(fix_covariance, dtype=float), witness, sel.ids, sel.position, sel.range,
             sel.sigma, covariance)
+        opening = np.flatnonzero(failed & ~self.fix_suspect & self.has_state)
+        # flags that trust raised against the lying fix before the test caught it are void
+        self._forget_rows(opening)
         if self.motion6 is None:
             self.fix_suspect = failed & self.has_state
             return None
         x, p = self.motion6
-        opening = np.flatnonzero(failed & ~self.fix_suspect & self.has_state)
         x[opening, 6:], p[opening, 6:, :], p[opening, :, 6:] = 0.0, 0.0, 0.0
-        p[opening, 6:, 6:] = bias_cov[opening] + np.einsum("bi,bj->bij", bias[opening],
-                                                           bias[opening])
+        spread = np.einsum("bi,bj->bij", bias[opening], bias[opening])
+        p[opening, 6:, 6:] = bias_cov[opening] + spread
         # close where the test passes and the error block itself no longer tells b from 0
         was_open = self.fix_suspect & ~failed
         b_nis = np.einsum("bi,bij,bj->b", x[:, 6:], inverse3(p[:, 6:, 6:], 1e-12), x[:, 6:])
@@ -306,6 +310,13 @@ class SwarmNodes:
         x[closing, 6:], p[closing, 6:, :], p[closing, :, 6:] = 0.0, 0.0, 0.0
         self.fix_suspect[closing] = False
         return np.where(self.fix_suspect, self.config.motion.accel_sigma_mps2, 0.0)
+
+    def _forget_rows(self, rows: np.ndarray) -> None:
+        """Trust's memory of every neighbour of ``rows`` (flags raised against a lying fix
+        are void)."""
+        memory = self.tracker.store
+        keys = np.unique(np.concatenate([memory.sbar.keys, memory.nbar.keys, memory.mbar.keys]))
+        memory.forget(keys[np.isin(keys // self.id_space, rows)])
 
     def _refine(self, sel: _Selection, weight, has_nb, prior_pos, prior_cov, fix_available,
                 fix_position, fix_covariance):
