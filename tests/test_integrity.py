@@ -188,9 +188,9 @@ def test_a_node_does_not_follow_a_jump_of_its_own_fix():
     assert all(flags[9:])  # raised by the epoch after the jump, and held
     trusting = runs["trusting"]
     assert not any(trusting[0]) and min(trusting[1][12:]) > 20.0  # follows the jump
-    # the suspect node keeps the fix's increments and its ranges' position: it stays well
-    # away from the spoofed one (a third of the trusting node's error, or less)
-    assert max(errors[12:]) < 0.5 * min(trusting[1][12:])
+    # the suspect node keeps the fix's increments and takes its place from the four ranges
+    # (trust forgot the flags it raised against the jumped fix): back within 1.5 m
+    assert max(errors[12:]) < 1.5
 
 
 def test_the_flag_is_never_raised_without_witnesses():
