@@ -53,8 +53,9 @@ def _arrays(rows: pd.DataFrame, shape: tuple[int, int, int]):
 
 
 def _per_run(a: dict, cold_epochs: int, denied: bool) -> dict[str, np.ndarray]:
-    """Per run (R,): victims, detected victims, their delays' sum is not kept (medians are
-    pooled); the final errors; and the false-alarm counts."""
+    """Per run (R,): victims and detected victims, the detected victims' delays (a list of one
+    array per run, pooled for the median), the three final errors (means over the run's victims
+    or other honest UAVs), and the flagged and watched UAV-epochs of the false-alarm share."""
     honest = a["honest"].astype(bool)
     attacked = a["own_fix_attacked"].astype(bool)
     suspect = a["own_fix_suspect"].astype(bool)

@@ -117,7 +117,8 @@ class FixIntegrity:
         ok = available[:, None] & valid[:, :width] & (np.linalg.norm(offset, axis=-1) > 0.0)
         s = self._slot
         self.ok[:, s], self.ids[:, s], self.white[:, s] = False, -1, 1.0
-        self.offset[:, s], self.range[:, s], self.nb_cov[:, s] = 0.0, 0.0, 0.0
+        self.offset[:, s], self.position[:, s] = 0.0, 0.0
+        self.range[:, s], self.nb_cov[:, s] = 0.0, 0.0
         self.ok[:, s, :width], self.ids[:, s, :width] = ok, np.where(ok, ids[:, :width], -1)
         self.offset[:, s, :width] = np.where(ok[..., None], offset, 0.0)
         self.position[:, s, :width] = np.where(ok[..., None], position[:, :width], 0.0)
