@@ -52,6 +52,9 @@ __all__ = ["FixIntegrity", "chi2_cdf", "chi2_quantile"]
 MAX_BIAS_VARIANCE_M2 = 1e8
 #: Iterations of the reweighted least squares (Huber weights at the previous fit).
 IRLS_ITERATIONS = 2
+#: The groups of rows packed together by their count of ranges (numerics only: the same
+#: answers, smaller matrices).
+PACK_GROUPS = ((2, 8), (9, 16), (17, 1 << 30))
 #: Gauss-Newton steps on the ranges at the corrected fix, for the fit's leftover.
 NONLINEAR_STEPS = 2
 
@@ -154,26 +157,22 @@ class FixIntegrity:
         key = row * (ids.max() + 2 if ids.size else 1) + ids
         return np.isin(key, np.unique(key[checked])) & ~np.isin(key, np.unique(key[jumped]))
 
-    def _entries(self):
-        """The window's ranges from steady neighbours, padded per row to the most any row has
-        (m): u (B, m, 3) lines of sight at the fix, r (B, m) residuals ||z - p_j|| - d_j, age
-        (B, m) epochs (0 the newest; -1 pads), and C (B, m, m) their covariance: range noise
-        sigma_j^2 on the diagonal, the fix's noise u_i^T Sigma_z u_k between ranges of one
-        epoch (it is white across epochs), and a neighbour's error u_i^T Sigma_j u_k between
-        ranges to one neighbour (its filtered state: constant over the window)."""
+    def _entries(self, entries, tested):
+        """The window's ranges ``entries`` (row, slot, column) of the rows ``tested``, padded per
+        row to the most any of them has (m): u (B, m, 3) lines of sight at the fix, r (B, m)
+        residuals ||z - p_j|| - d_j, age (B, m) epochs (0 the newest; -1 pads), and C (B, m, m)
+        their covariance: range noise sigma_j^2 on the diagonal, the fix's noise
+        u_i^T Sigma_z u_k between ranges of one epoch (it is white across epochs), and a
+        neighbour's error u_i^T Sigma_j u_k between ranges to one neighbour (its filtered state:
+        constant over the window)."""
         w_max = self.ok.shape[1]
-        row, slot, col = np.nonzero(self.ok)
-        keep = self._steady(row, slot, col)
-        row, slot, col = row[keep], slot[keep], col[keep]
-        # only rows with two ranges or more can be tested: the others are left out
-        count = np.bincount(row, minlength=self.ok.shape[0])
-        tested = np.flatnonzero(count >= 2)
-        keep = count[row] >= 2
+        row, slot, col = entries
+        keep = np.isin(row, tested)
         row, slot, col = row[keep], slot[keep], col[keep]
         slot_row = row
         row = np.searchsorted(tested, row)
         b_rows = tested.size
-        count = count[tested]
+        count = np.bincount(row, minlength=b_rows)
         m = max(int(count.max()) if count.size else 0, 1)
         at = np.arange(row.size) - np.concatenate([[0], np.cumsum(count)[:-1]])[row]
         offset = self.offset[slot_row, slot, col]
@@ -216,7 +215,7 @@ class FixIntegrity:
                + np.where(same_nb, 0.5 * (nb_part + np.swapaxes(nb_part, 1, 2)), 0.0))
         idx = np.arange(m)
         cov[:, idx, idx] += white
-        return tested, u, r, age, cov, (offsets, reach)
+        return u, r, age, cov, (offsets, reach)
 
     def _window_fit(self, u, r, use, cov, geometry):
         """:meth:`_gls` of the rows with two or more ranges in ``use``, packed to the most
@@ -308,10 +307,28 @@ class FixIntegrity:
         liar's lies are not one constant bias), and it holds at least two ranges. Returns b^
         (B, 3), its covariance J^-1 (B, 3, 3) and T / limit (B,) of the window that exceeds
         its limit the most (0 where none passes)."""
-        b_rows, w_max, _ = self.ok.shape
-        tested, u, r, age, cov, geometry = self._entries()
-        best = np.zeros(tested.size)
-        bias, info = np.zeros((tested.size, 3)), np.zeros((tested.size, 3, 3))
+        b_rows = self.ok.shape[0]
+        row, slot, col = np.nonzero(self.ok)
+        keep = self._steady(row, slot, col)
+        entries = row[keep], slot[keep], col[keep]
+        # rows with two ranges or more can be tested; they are packed in groups of similar
+        # counts, so that a crowded row does not make every row's matrices large
+        count = np.bincount(entries[0], minlength=b_rows)
+        out = np.zeros(b_rows), np.zeros((b_rows, 3)), np.zeros((b_rows, 3, 3))
+        for low, high in PACK_GROUPS:
+            tested = np.flatnonzero((count >= low) & (count <= high))
+            if tested.size:
+                best, bias, info = self._fit_rows(*self._entries(entries, tested))
+                out[0][tested], out[1][tested] = best, bias
+                out[2][tested] = inverse3(info, 1.0 / MAX_BIAS_VARIANCE_M2)
+        return out[1], out[2], out[0]
+
+    def _fit_rows(self, u, r, age, cov, geometry):
+        """The windows' fits of packed rows: (T / limit, b^, J) of the window that exceeds its
+        limit the most (0, 0, 0 where none passes; :meth:`_fit`)."""
+        w_max = self.ok.shape[1]
+        best = np.zeros(r.shape[0])
+        bias, info = np.zeros((r.shape[0], 3)), np.zeros((r.shape[0], 3, 3))
         for w in sorted({min(2, w_max), w_max}):
             b_w, j_w, t_w, left, count = self._window_fit(u, r, (age >= 0) & (age < w), cov,
                                                           geometry)
@@ -321,10 +338,7 @@ class FixIntegrity:
             best = np.where(better, score, best)
             bias = np.where(better[:, None], b_w, bias)
             info = np.where(better[:, None, None], j_w, info)
-        out = np.zeros(b_rows), np.zeros((b_rows, 3)), np.zeros((b_rows, 3, 3))
-        out[0][tested], out[1][tested] = best, bias
-        out[2][tested] = inverse3(info, 1.0 / MAX_BIAS_VARIANCE_M2)
-        return out[1], out[2], out[0]
+        return best, bias, info
 
     def check(self, available, fix, fix_cov, valid, ids, position, rng, sigma, covariance):
         """Record this epoch and test: (suspect (B,), T (B,), b^ (B, 3) and its covariance

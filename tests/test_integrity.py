@@ -122,6 +122,37 @@ def test_false_alarms_stay_near_alpha_when_the_model_holds():
     assert called / (rows * epochs) < 10 * alpha
 
 
+def test_packing_rows_in_groups_changes_no_answer(monkeypatch):
+    """The rows are packed by their count of ranges for speed; one pack of all gives the same
+    verdicts, statistics and estimates."""
+    import fg_refine.integrity as integrity
+
+    def run():
+        rng = np.random.default_rng(5)
+        rows, k = 300, 6
+        test = FixIntegrity(rows, window_epochs=6, width=k, false_alarm=1e-3, huber_k=1.345)
+        nb = rng.normal(0, 12.0, (rows, k, 3))
+        out = []
+        for t in range(8):
+            valid = rng.random((rows, k)) < 0.5
+            fix = rng.normal(0, 2.0, (rows, 3)) + (t >= 4) * np.array([9.0, 0, 0])
+            ranges = np.linalg.norm(nb, axis=2) + rng.normal(0, 0.3, (rows, k))
+            out.append(test.check(np.ones(rows, bool), fix, np.broadcast_to(4 * np.eye(3),
+                                  (rows, 3, 3)), valid, np.tile(np.arange(k), (rows, 1)), nb,
+                                  ranges, np.full((rows, k), 0.3),
+                                  np.broadcast_to(NB_COV, (rows, k, 3, 3))))
+        return out
+
+    grouped = run()
+    monkeypatch.setattr(integrity, "PACK_GROUPS", ((2, 1 << 30),))
+    single = run()
+    assert sum(int(g[0].sum()) for g in grouped) > 0  # the jump is seen somewhere
+    for g, o in zip(grouped, single, strict=True):
+        np.testing.assert_array_equal(g[0], o[0])
+        for a, b in zip(g[1:], o[1:], strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+
+
 # --- the fix-error block of the motion filter ----------------------------------------------------
 
 @FAST
