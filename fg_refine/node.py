@@ -269,17 +269,37 @@ class SwarmNodes:
                                                cfg.integrity.neighbour_speed_mps)
         return sel
 
-    def _own_fix_test(self, fix_available, fix_position, fix_covariance, sel: _Selection):
-        """The integrity test of every row's fix (fg_refine.integrity) and the state of its
-        error block in the constant-velocity filter. Opened when the test first fails: b = 0
-        with covariance J^-1 + b^ b^T (the test's uncertainty and its estimate's size, so
-        that a false alarm moves nothing and a true bias is free to take what the fix says),
-        uncorrelated with (p, v); trust forgets what it learnt of the row's neighbours (its
-        flags were raised against the lying fix). Closed (b = 0, P_b = 0) once the test passes
-        and the block's own estimate is within the test's limit of 0 (b^T P_bb^-1 b). Returns
-        each row's bias walk (m/s^2): the motion model's sigma_a while open, else 0. Without
-        that filter
-        (Static, RandomWalk) a suspect fix is dropped instead (:meth:`step`)."""
+    def _jumped(self, fix_available, fix_position, fix_covariance, dt):
+        """The fix against the filter's prediction (rows with a closed error block):
+        nu = z - x_p, S = P_pp + Sigma_z of the predicted state, jumped where
+        nu^T S^-1 nu > chi2_3(1 - alpha). Returns (jumped (B,), nu (B, 3), S (B, 3, 3))."""
+        model = self.config.motion
+        b = fix_available.shape[0]
+        jumped, nu, s = np.zeros(b, dtype=bool), np.zeros((b, 3)), np.zeros((b, 3, 3))
+        rows = np.flatnonzero(fix_available & self.has_state & ~self.fix_suspect)
+        if rows.size:
+            x, p = motion.predict(self.motion6[0][rows], self.motion6[1][rows],
+                                  model.default_dt_s if dt is None else dt,
+                                  model.accel_sigma_mps2)
+            nu[rows] = np.asarray(fix_position, dtype=float)[rows] - x[:, :3]
+            s[rows] = p[:, :3, :3] + np.asarray(fix_covariance, dtype=float)[rows]
+            nis = np.einsum("bi,bij,bj->b", nu[rows], inverse3(s[rows], 0.0), nu[rows])
+            jumped[rows] = nis > self.integrity.bias_limit
+        return jumped, nu, s
+
+    def _own_fix_test(self, fix_available, fix_position, fix_covariance, sel: _Selection,
+                      dt=None):
+        """The integrity tests of every row's fix and the state of its error block in the
+        constant-velocity filter. Tests: the window's ranges (fg_refine.integrity) and, with
+        that filter, :meth:`_jumped` (the fix against the prediction: it needs no witness).
+        Opened when a test first fails: b = 0 with covariance J^-1 + b^ b^T (the test's
+        uncertainty and its estimate's size, so that a false alarm moves nothing and a true
+        bias is free to take what the fix says; after a jump b^ = nu, J^-1 = S), uncorrelated
+        with (p, v); trust forgets what it learnt of the row's neighbours (its flags were
+        raised against the lying fix). Closed (b = 0, P_b = 0) once the tests pass and the
+        block's own estimate is within the test's limit of 0 (b^T P_bb^-1 b). Returns each
+        row's bias walk (m/s^2): the motion model's sigma_a while open, else 0. Without that
+        filter (Static, RandomWalk) a suspect fix is dropped instead (:meth:`step`)."""
         # the test hears neighbours that report a covariance and that trust did not flag at
         # the previous epoch (a flagged one may be the liar)
         if sel.reported is None:  # nobody reported a covariance: no witness
@@ -292,6 +312,12 @@ class SwarmNodes:
             fix_available, np.asarray(fix_position, dtype=float),
             np.asarray(fix_covariance, dtype=float), witness, sel.ids, sel.position, sel.range,
             sel.sigma, covariance)
+        if self.motion6 is not None:
+            jumped, nu, s_cov = self._jumped(fix_available, fix_position, fix_covariance, dt)
+            by_jump = jumped & ~failed
+            bias = np.where(by_jump[:, None], nu, bias)
+            bias_cov = np.where(by_jump[:, None, None], s_cov, bias_cov)
+            failed = failed | jumped
         opening = np.flatnonzero(failed & ~self.fix_suspect & self.has_state)
         # flags that trust raised against the lying fix before the test caught it are void
         self._forget_rows(opening)
@@ -360,7 +386,7 @@ class SwarmNodes:
         sel = self._select(cand, now)
         bias_accel = None
         if self.integrity is not None:
-            bias_accel = self._own_fix_test(fix_available, fix_position, fix_covariance, sel)
+            bias_accel = self._own_fix_test(fix_available, fix_position, fix_covariance, sel, dt)
             if self.motion6 is None:  # no filter to carry the fix's error: drop a suspect fix
                 fix_available = fix_available & ~self.fix_suspect
                 bias_accel = None

@@ -224,11 +224,17 @@ def test_a_node_does_not_follow_a_jump_of_its_own_fix():
     assert max(errors[12:]) < 1.5
 
 
-def test_the_flag_is_never_raised_without_witnesses():
+def test_without_witnesses_only_a_jump_against_the_prediction_is_caught():
+    """No neighbour at all: a fix that moves as a UAV can is never suspect; one that jumps
+    30 m between two epochs is (the fix against the filter's prediction), and the node then
+    keeps its prediction instead of the jumped fix."""
     node = fr.UavNode(fr.NodeConfig(), initial=fr.Prior(np.zeros(3), np.eye(3)))
-    for t in range(5):
-        step = node.step(fr.Prior([30.0 * t, 0, 0], np.eye(3)), [], now=float(t))
+    for t in range(8):
+        step = node.step(fr.Prior([1.0 * t, 0, 0], np.eye(3)), [], now=float(t))
         assert not step.own_fix_suspect
+    step = node.step(fr.Prior([38.0, 0, 0], np.eye(3)), [], now=8.0)
+    assert step.own_fix_suspect
+    assert abs(step.state.position[0] - 8.0) < 3.0  # where the UAV is, not where the fix is
 
 
 def test_integrity_config_validation():
