@@ -56,6 +56,12 @@ MODES = ("fix", "low_confidence", "loss", "multilateration")
 #: Integer codes of MODES used in array outputs.
 MODE_CODES = {name: code for code, name in enumerate(MODES)}
 
+#: The jump test (SwarmNodes._jumped) leaves out a fix whose reported variance (the trace of
+#: its covariance) differs from the UAV's last fix's by more than this factor: the receiver has
+#: changed its mode, and its error with it. A judgement, not a fit: the published cold start
+#: changes it 16-fold; an honest receiver's report drifts far less between two epochs.
+REGIME_CHANGE = 2.0
+
 #: A multilaterated start rests on the very ranges the graph then uses, so its covariance (the
 #: range information at the solution) is inflated by this before it becomes the prior: it is
 #: mostly a starting point (the published gamma_boot).
@@ -178,8 +184,10 @@ class SwarmNodes:
         # (p, v) per row and its 6 x 6 covariance, for ConstantVelocity
         ic = config.integrity
         self.motion6 = motion.start(config.motion, self.position, self.covariance, ic.enabled)
-        # rows whose fix is treated as suspect (its error block open)
+        # rows whose fix is treated as suspect (its error block open), and the trace of each
+        # row's last fix covariance (m^2; NaN before the first)
         self.fix_suspect = np.zeros(b, dtype=bool)
+        self._fix_trace = np.full(b, np.nan)
         self._flagged = np.full((b, 1), -1, dtype=np.int64)  # ids trust flagged last epoch
         self.integrity = None if not ic.enabled else FixIntegrity(
             b, ic.window_epochs, config.max_neighbours, ic.false_alarm,
@@ -270,9 +278,10 @@ class SwarmNodes:
         return sel
 
     def _jumped(self, fix_available, fix_position, fix_covariance, dt):
-        """The fix against the filter's prediction (rows with a closed error block):
-        nu = z - x_p, S = P_pp + Sigma_z of the predicted state, jumped where
-        nu^T S^-1 nu > chi2_3(1 - alpha). Returns (jumped (B,), nu (B, 3), S (B, 3, 3))."""
+        """The fix against the filter's prediction (rows with a closed error block and a fix of
+        the same accuracy regime as their last, REGIME_CHANGE): nu = z - x_p, S = P_pp +
+        Sigma_z of the predicted state, jumped where nu^T S^-1 nu > chi2_3(1 - alpha). Returns
+        (jumped (B,), nu (B, 3), S (B, 3, 3))."""
         model = self.config.motion
         b = fix_available.shape[0]
         jumped, nu, s = np.zeros(b, dtype=bool), np.zeros((b, 3)), np.zeros((b, 3, 3))
@@ -285,6 +294,13 @@ class SwarmNodes:
             s[rows] = p[:, :3, :3] + np.asarray(fix_covariance, dtype=float)[rows]
             nis = np.einsum("bi,bij,bj->b", nu[rows], inverse3(s[rows], 0.0), nu[rows])
             jumped[rows] = nis > self.integrity.bias_limit
+        # a receiver that reports another accuracy than at its last fix (its cold start ended,
+        # it re-acquired) has started a new error: its fix is not tested against a prediction
+        # built on the old one
+        trace = np.trace(np.asarray(fix_covariance, dtype=float), axis1=1, axis2=2)
+        prev = self._fix_trace
+        jumped &= (trace <= REGIME_CHANGE * prev) & (prev <= REGIME_CHANGE * trace)
+        self._fix_trace = np.where(fix_available, trace, prev)
         return jumped, nu, s
 
     def _own_fix_test(self, fix_available, fix_position, fix_covariance, sel: _Selection,

@@ -237,6 +237,22 @@ def test_without_witnesses_only_a_jump_against_the_prediction_is_caught():
     assert abs(step.state.position[0] - 8.0) < 3.0  # where the UAV is, not where the fix is
 
 
+def test_a_fix_of_a_new_accuracy_regime_is_not_a_jump():
+    """The cold start ends: the receiver reports a 16x smaller variance and its (correlated)
+    error starts afresh, 12 m from where the old one had put the prediction. That is not a
+    spoof: the jump test leaves the first fix of a new regime out (REGIME_CHANGE)."""
+    node = fr.UavNode(fr.NodeConfig(), initial=fr.Prior(np.zeros(3), 16 * np.eye(3)))
+    for t in range(6):
+        node.step(fr.Prior([12.0, 0, 0], 16 * np.eye(3)), [], now=float(t))
+    step = node.step(fr.Prior([0.0, 0, 0], np.eye(3)), [], now=6.0)
+    assert not step.own_fix_suspect
+    # the same move at the same accuracy is a jump
+    node = fr.UavNode(fr.NodeConfig(), initial=fr.Prior(np.zeros(3), np.eye(3)))
+    for t in range(6):
+        node.step(fr.Prior([12.0, 0, 0], np.eye(3)), [], now=float(t))
+    assert node.step(fr.Prior([0.0, 0, 0], np.eye(3)), [], now=6.0).own_fix_suspect
+
+
 def test_integrity_config_validation():
     with pytest.raises(fr.FgRefineError, match="false_alarm"):
         fr.IntegrityConfig(false_alarm=0.0)
