@@ -19,6 +19,7 @@ from .experiments import (
     _execute,
     _Plan,
     _sweep_plan,
+    check_preset,
     run_seeds,
 )
 from .ownfix import own_fix_measures
@@ -146,10 +147,7 @@ def compare_presets(base: sim.Scenario, presets: Sequence[str] = ("paper", "defa
     """:func:`compare` of the named presets on ``base`` and of scenario files (each named by
     its stem), with a ``meaning`` column after ``metric`` (what ``fg-refine compare`` writes)."""
     variants = {}
-    for preset in presets:
-        if preset not in sim.PRESETS:
-            raise sim.ScenarioError(f"unknown preset {preset!r}; presets are "
-                                    f"{', '.join(sim.PRESETS)}")
+    for preset in map(check_preset, presets):
         variants[preset] = base.with_(refine={"preset": preset})
     for path in variant_files:
         variants[Path(path).stem] = sim.Scenario.load(path)

@@ -315,6 +315,14 @@ class SweepResult:
     runs: pd.DataFrame
 
 
+def check_preset(preset: str) -> str:
+    """``preset`` if it is one of sim.PRESETS, else a ScenarioError naming them."""
+    if preset not in sim.PRESETS:
+        raise sim.ScenarioError(f"unknown preset {preset!r}; presets are "
+                                f"{', '.join(sim.PRESETS)}")
+    return preset
+
+
 def _fractions(fractions: Sequence[float]) -> list[float]:
     out = []
     for f in fractions:

@@ -24,7 +24,15 @@ import pandas as pd
 
 import sim
 
-from .experiments import Progress, RunOptions, _execute, _fractions, _Plan, run_seeds
+from .experiments import (
+    Progress,
+    RunOptions,
+    _execute,
+    _fractions,
+    _Plan,
+    check_preset,
+    run_seeds,
+)
 
 __all__ = ["OwnFixResult", "own_fix_sweep", "own_fix_measures", "SWEEP_COLUMNS"]
 
@@ -139,9 +147,7 @@ def _check(attack: str, presets: Sequence[str]) -> list[str]:
     if not presets or len(set(presets)) != len(presets):
         raise sim.ScenarioError(f"presets must be distinct and not empty, got {presets!r}")
     for preset in presets:
-        if preset not in sim.PRESETS:
-            raise sim.ScenarioError(f"unknown preset {preset!r}; presets are "
-                                    f"{', '.join(sim.PRESETS)}")
+        check_preset(preset)
     return presets
 
 

@@ -103,11 +103,11 @@ class FixIntegrity:
         shape = (rows, window_epochs, width)
         self.ok = np.zeros(shape, dtype=bool)
         self.ids = np.full(shape, -1, dtype=np.int64)
-        self.offset = np.zeros(shape + (3,))  # fix - p_j (m)
         self.position = np.zeros(shape + (3,))  # p_j (m)
         self.range = np.zeros(shape)
         self.white = np.ones(shape)  # sigma_j^2: the range's own variance
         self.nb_cov = np.zeros(shape + (3, 3))
+        self.fix = np.zeros((rows, window_epochs, 3))  # z (m)
         self.fix_cov = np.zeros((rows, window_epochs, 3, 3))
         self._slot = 0
 
@@ -120,15 +120,13 @@ class FixIntegrity:
         ok = available[:, None] & valid[:, :width] & (np.linalg.norm(offset, axis=-1) > 0.0)
         s = self._slot
         self.ok[:, s], self.ids[:, s], self.white[:, s] = False, -1, 1.0
-        self.offset[:, s], self.position[:, s] = 0.0, 0.0
-        self.range[:, s], self.nb_cov[:, s] = 0.0, 0.0
+        self.position[:, s], self.range[:, s], self.nb_cov[:, s] = 0.0, 0.0, 0.0
         self.ok[:, s, :width], self.ids[:, s, :width] = ok, np.where(ok, ids[:, :width], -1)
-        self.offset[:, s, :width] = np.where(ok[..., None], offset, 0.0)
         self.position[:, s, :width] = np.where(ok[..., None], position[:, :width], 0.0)
         self.range[:, s, :width] = np.where(ok, rng[:, :width], 0.0)
         self.white[:, s, :width] = np.where(ok, sigma[:, :width] ** 2, 1.0)
         self.nb_cov[:, s, :width] = np.where(ok[..., None, None], covariance[:, :width], 0.0)
-        self.fix_cov[:, s] = fix_cov
+        self.fix[:, s], self.fix_cov[:, s] = fix, fix_cov
         self._slot = (s + 1) % self.ok.shape[1]
 
     def _steady(self, row, slot, col):
@@ -175,7 +173,7 @@ class FixIntegrity:
         count = np.bincount(row, minlength=b_rows)
         m = max(int(count.max()) if count.size else 0, 1)
         at = np.arange(row.size) - np.concatenate([[0], np.cumsum(count)[:-1]])[row]
-        offset = self.offset[slot_row, slot, col]
+        offset = self.fix[slot_row, slot] - self.position[slot_row, slot, col]  # z - p_j
         dist = np.linalg.norm(offset, axis=1)
         u = np.zeros((b_rows, m, 3))
         r = np.zeros((b_rows, m))

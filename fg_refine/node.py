@@ -96,8 +96,8 @@ class SwarmStep:
     (B, n) which entered the graph; n_used (B,); iterations (B,), converged (B,), cost (B,) (0
     unless the nodes were made ``with_cost``); checked (B, K) the ids trust checked
     (``selected``, or every fresh candidate with ``select_unflagged``) and checked_flagged (B, K)
-    which of them are flagged; own_fix_suspect (B,) whose fix failed the integrity test this
-    epoch (fg_refine.integrity; always False with the test off) and entered corrected."""
+    which of them are flagged; own_fix_suspect (B,) whose fix the node treats as suspect this
+    epoch (an integrity test failed and has not cleared; always False with the tests off)."""
 
     position: np.ndarray
     covariance: np.ndarray
