@@ -37,6 +37,9 @@ COMPARE_METRICS = {
     "anees_post_in_band": "epochs from 10 whose ANEES lies in its 95 % chi-square band",
     "rmse_over_crlb_post": "refined RMSE / sqrt(mean CRLB trace), mean over epochs from 10",
     "rmse_over_crlb_nbunc_post": "the same against the bound with neighbour uncertainty",
+    "rmse_over_pcrlb_post": "refined RMSE / sqrt(mean posterior bound over time: every honest "
+                            "fix and range so far, the swarm jointly; sim.bound), mean over "
+                            "epochs from 10",
     "precision_final": "ensemble (20 % attackers): flagged malicious / flagged, last epoch",
     "recall_final": "ensemble: flagged malicious / malicious selected, last epoch",
     "f1_final": "ensemble (20 % attackers): F1 of flags against the truly malicious, last epoch",
@@ -100,6 +103,7 @@ def _variant_measures(rows: pd.DataFrame, cohort, sweep_result, own_fix) -> dict
                                      & (anees_post["anees"] <= anees_post["high"])).sum()),
         "rmse_over_crlb_post": eff_post["ratio"].mean(),
         "rmse_over_crlb_nbunc_post": eff_post["ratio_nbunc"].mean(),
+        "rmse_over_pcrlb_post": eff_post["ratio_pcrlb"].mean(),
         "precision_final": float(det["precision"].iloc[-1]),
         "recall_final": float(det["recall"].iloc[-1]),
         "f1_final": float(det["f1"].iloc[-1]),

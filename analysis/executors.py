@@ -48,6 +48,7 @@ def make_tasks(tag: str, scenario: sim.Scenario, seeds: Sequence[int], backend: 
     if backend not in sim.BACKENDS:
         raise sim.ScenarioError(f"backend must be one of {', '.join(sim.BACKENDS)}, "
                                 f"got {backend!r}")
+    sim.check_backend(scenario, backend)
     data = scenario.to_dict()
     return [Task(tag, data, tuple(int(s) for s in seeds[k:k + chunk_runs]), k, backend, reducer)
             for k in range(0, len(seeds), chunk_runs)]

@@ -337,18 +337,25 @@ def _fractions(fractions: Sequence[float]) -> list[float]:
     return out
 
 
+def _arms(scenario: sim.Scenario) -> tuple[str, ...]:
+    """The sweep's arms: both for a node preset; the centralized presets have no trust to turn
+    off, and run the method's own arm alone (reported as ``trust``, the method as configured)."""
+    return ARMS[:1] if scenario.refine.preset in sim.CENTRALIZED_PRESETS else ARMS
+
+
 def _sweep_plan(scenario, runs, seed, fractions) -> _Plan:
     scenario = _base(scenario)
     fracs = _fractions(fractions)
     seeds = run_seeds(seed, runs)
+    arms = _arms(scenario)
     parts = [(f"{f!r}/{arm}", scenario.with_(adversary={"fraction": f}).with_trust(
                   arm == "trust"))
-             for f in fracs for arm in ARMS]
+             for f in fracs for arm in arms]
 
     def assemble(finals: dict[str, pd.DataFrame]) -> SweepResult:
         records = []
         for f in fracs:
-            for arm in ARMS:
+            for arm in arms:
                 final = finals[f"{f!r}/{arm}"]
                 for r, err in zip(final["run"], final["final_err"], strict=True):
                     records.append((f, arm, int(r), seeds[int(r)], float(err)))

@@ -159,7 +159,9 @@ def anees_by_epoch(rows: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
 def efficiency_by_epoch(rows: pd.DataFrame) -> pd.DataFrame:
     """Per epoch, the honest refined RMSE against the Cramer-Rao bound of the same problems
     (rows whose bound is finite): rmse_m, crlb_m = sqrt(mean CRLB trace), their ratio, and the
-    same with neighbour position uncertainty (``*_nbunc``)."""
+    same with neighbour position uncertainty (``*_nbunc``); and against the swarm's posterior
+    bound over time (sim.bound), over all honest rows where it exists: pcrlb_m,
+    ratio_pcrlb."""
     h = rows[rows["honest"]]
     out = []
     for epoch, part in h.groupby("epoch", sort=True):
@@ -168,6 +170,10 @@ def efficiency_by_epoch(rows: pd.DataFrame) -> pd.DataFrame:
         rmse = float(np.sqrt(np.mean(p["refined_err"] ** 2))) if len(p) else float("nan")
         crlb = float(np.sqrt(p["crlb_trace_m2"].mean())) if len(p) else float("nan")
         unc = float(np.sqrt(p["crlb_nbunc_trace_m2"].mean())) if len(p) else float("nan")
-        out.append((int(epoch), rmse, crlb, rmse / crlb, unc, rmse / unc, int(fin.sum())))
+        q = part[np.isfinite(part["pcrlb_trace_m2"])]
+        q_rmse = float(np.sqrt(np.mean(q["refined_err"] ** 2))) if len(q) else float("nan")
+        pcrlb = float(np.sqrt(q["pcrlb_trace_m2"].mean())) if len(q) else float("nan")
+        out.append((int(epoch), rmse, crlb, rmse / crlb, unc, rmse / unc, int(fin.sum()),
+                    pcrlb, q_rmse / pcrlb))
     return pd.DataFrame(out, columns=["epoch", "rmse_m", "crlb_m", "ratio", "crlb_nbunc_m",
-                                      "ratio_nbunc", "count"])
+                                      "ratio_nbunc", "count", "pcrlb_m", "ratio_pcrlb"])

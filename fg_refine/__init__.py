@@ -19,6 +19,7 @@ from .config import (
     COVARIANCE_RULES,
     KERNELS,
     MOTION_MODELS,
+    CentralizedConfig,
     ConstantVelocity,
     IntegrityConfig,
     NodeConfig,
@@ -51,6 +52,8 @@ __all__ = [
     "MODES",
     "MOTION_MODELS",
     "Candidates",
+    "CentralizedConfig",
+    "CentralizedSwarm",
     "ConstantVelocity",
     "FgRefineError",
     "IntegrityConfig",
@@ -84,3 +87,13 @@ __all__ = [
     "rssi_quality",
     "select_neighbours",
 ]
+
+
+def __getattr__(name: str):
+    """fg_refine.CentralizedSwarm loads GTSAM on first use (simulation workers that run nodes
+    with the batched engine start without it)."""
+    if name == "CentralizedSwarm":
+        from .centralized import CentralizedSwarm
+
+        return CentralizedSwarm
+    raise AttributeError(f"module 'fg_refine' has no attribute {name!r}")

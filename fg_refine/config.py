@@ -20,7 +20,7 @@ from .errors import FgRefineError
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
            "FLAG_RULES", "WEIGHT_RULES", "FUSIONS", "MOTION_MODELS", "RefineConfig", "TrustConfig",
            "NodeConfig", "IntegrityConfig", "Static", "RandomWalk", "ConstantVelocity",
-           "MotionModel"]
+           "MotionModel", "CentralizedConfig", "KINEMATIC_SIGMA_M"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849,
@@ -480,3 +480,38 @@ class NodeConfig(_Validated):
                    max_age_s=1.5, max_neighbours=6, min_quality=0.0,
                    no_neighbour_rule="fix_or_previous", select_unflagged=False,
                    neighbour_speed_mps=0.0, integrity=IntegrityConfig.disabled())
+
+
+#: sigma (m) of the exact kinematic relation p^k = p^{k-1} + dt v^k: a numerical stand-in for an
+#: equality, 50 times below the smallest range sigma of the published world (its variance,
+#: 1e-4 m^2 a step, is lost against every fix's). At 1e-3 m GTSAM's Cholesky factorisation
+#: declares the published swarm's systems indeterminate (8 of 10 seeds, measured).
+KINEMATIC_SIGMA_M = 1e-2
+
+@dataclass(frozen=True)
+class CentralizedConfig(_Validated):
+    """The centre's models.
+
+    Fields
+    ------
+    accel_sigma_mps2 : sigma_a, the platform's acceleration noise per axis (m/s^2, > 0): its
+        velocity changes by N(0, (sigma_a dt)^2) per step. A platform spec (the simulator passes
+        its world's motion section).
+    speed_sigma_mps : sigma_v, the prior on every velocity before the first epoch (m/s per axis).
+    unreported_sigma_m : the per-axis sigma (m) given to a fix reported without a covariance.
+    lag_s : the fixed-lag smoother's window (s, > 0): states older than this are marginalised,
+        so an epoch's cost stays flat. LAG_S (docs/methods.md: the window against the whole
+        past, measured).
+    smoother : also keep what ``smoothed()`` needs (the ``centralized-smoother`` preset).
+    """
+
+    accel_sigma_mps2: float = 0.2
+    speed_sigma_mps: float = 1.0
+    unreported_sigma_m: float = 10.0
+    lag_s: float = 10.0
+    smoother: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "lag_s"):
+            v.real(f"CentralizedConfig.{name}", getattr(self, name), low=0.0, low_open=True)
+        v.boolean("CentralizedConfig.smoother", self.smoother)

@@ -5,6 +5,7 @@ from .adversary import ATTACK_MODELS, Spoofing, make_attack
 from .run import (
     BACKENDS,
     COLUMNS,
+    check_backend,
     check_footprint,
     footprint,
     frame_of,
@@ -15,6 +16,7 @@ from .run import (
 )
 from .scenario import (
     ATTACKS,
+    CENTRALIZED_PRESETS,
     PRESETS,
     Adversary,
     Fixes,
@@ -36,6 +38,7 @@ __all__ = [
     "make_attack",
     "COLUMNS",
     "PRESETS",
+    "CENTRALIZED_PRESETS",
     "STREAMS",
     "Adversary",
     "Fixes",
@@ -49,6 +52,7 @@ __all__ = [
     "node_config",
     "footprint",
     "check_footprint",
+    "check_backend",
     "run",
     "run_many_arrays",
     "run_many_lockstep",

@@ -7,6 +7,8 @@ plain arrays (:class:`Epoch`, :class:`Messages`); it knows nothing of the estima
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +26,12 @@ from .world import (
     reflect,
 )
 
-__all__ = ["SimWorld", "Epoch", "Messages", "cov_diag"]
+__all__ = ["SimWorld", "Epoch", "Messages", "cov_diag", "motion_rms_mps", "MOTION_STAT_RUNS"]
+
+#: Runs of truth motion behind :func:`motion_rms_mps`, on seeds of their own (drawn from
+#: MOTION_STAT_ENTROPY, apart from every experiment's run_seeds).
+MOTION_STAT_RUNS = 200
+MOTION_STAT_ENTROPY = 0x6D6F74696F6E
 
 
 def cov_diag(scale: np.ndarray, vertical: float) -> np.ndarray:
@@ -60,7 +67,10 @@ class Epoch:
     (R, N, 3), fix_cov (R, N, 3, 3), available (R, N), low_confidence (cold-start fixes flagged
     by their stack); cold (R, N) the cold-start phase; baseline (R, N, 3) the latest fix held;
     n_heard (R, N); own_fix_attacked (R, N) the fixes an own-fix attack spoofs or jams; the
-    messages; measured_vel (R * N, 3) or None; now and the messages' stamp (s)."""
+    messages; measured_vel (R * N, 3) or None; now and the messages' stamp (s); lie_pos (R, N,
+    3) and lie_cov (R, N, 3, 3) what every malicious UAV broadcasts this epoch, its claimed
+    fix (NaN covariance where it reports none; the rows of honest UAVs are unused);
+    reflected (R, N, 3) the coordinates this epoch's move mirrored at a wall."""
 
     t: int
     now: float
@@ -76,6 +86,9 @@ class Epoch:
     own_fix_attacked: np.ndarray
     messages: Messages
     measured_vel: np.ndarray | None
+    lie_pos: np.ndarray
+    lie_cov: np.ndarray
+    reflected: np.ndarray
 
 
 class _Links:
@@ -147,6 +160,8 @@ class SimWorld:
         self.vel_noise = np.stack([d.velocity_noise for d in draws]) \
             if fx.velocity_sigma_mps > 0 else None
         self.baseline = self.initial.copy()
+        #: (R, N, 3) the coordinates the last step mirrored at a wall (never for a recording)
+        self.reflected = np.zeros((self.r_count, self.n, 3), dtype=bool)
 
     def _move(self, t: int) -> np.ndarray | None:
         """Truth to epoch t; the velocity sensor's reading of this epoch's motion (or None)."""
@@ -157,6 +172,7 @@ class SimWorld:
             self.vel += self.accel[:, t]
             np.clip(self.vel, -sc.motion.speed_clip_mps, sc.motion.speed_clip_mps, out=self.vel)
             self.pos += self.vel * sc.world.dt_s
+            self.reflected = (self.pos < 0.0) | (self.pos > sc.world.box_m)
             reflect(self.pos, self.vel, sc.world.box_m)
         else:
             self.pos = np.repeat(self.world.truth[t][None], self.r_count, axis=0)
@@ -281,9 +297,13 @@ class SimWorld:
             self._log(t, msgs, dist)
         dt = self.scenario.world.dt_s
         fx = self.scenario.fixes
+        lie_cov = np.full((self.r_count, self.n, 3, 3), np.nan)
+        if spoof_cov is not None:
+            lie_cov[has_cov] = spoof_cov[has_cov]
         return Epoch(t, t * dt, (t - 1) * dt, self.pos, fix_pos, fix_cov, available,
                      bool(t < fx.cold_epochs and fx.cold_low_confidence), cold,
-                     self.baseline, n_heard, self._attacked(t), msgs, measured_vel)
+                     self.baseline, n_heard, self._attacked(t), msgs, measured_vel, spoof_pos,
+                     lie_cov, self.reflected)
 
     def _attacked(self, t: int) -> np.ndarray:
         if all(d.own_fix is None for d in self.draws):
@@ -304,3 +324,35 @@ class SimWorld:
                 "truth_x": self.pos[r, j, 0], "truth_y": self.pos[r, j, 1],
                 "truth_z": self.pos[r, j, 2],
             })
+
+
+def motion_rms_mps(scenario: Scenario, world=None) -> float:
+    """The RMS per-axis change (m/s) of a UAV's mean velocity (p^k - p^{k-1}) / dt from one step
+    to the next: the second moment of the platform's real motion, its walls and speed limit
+    included, which the N(0, accel_sigma_mps^2) of the motion section alone understates.
+
+    Simulated worlds: over MOTION_STAT_RUNS runs of the truth motion alone, on seeds no
+    experiment uses (a property of the world model, not of any estimate). A recorded world
+    (sim.realdata): over its own truth."""
+    if world is not None:
+        return _rms_change(np.asarray(world.truth, dtype=float), scenario.world.dt_s)
+    return _simulated_motion_rms(scenario.world, scenario.motion)
+
+
+@functools.lru_cache(maxsize=32)
+def _simulated_motion_rms(world, motion) -> float:
+    """motion_rms_mps of a simulated world (its world and motion sections decide it)."""
+    seeds = np.random.SeedSequence(MOTION_STAT_ENTROPY).generate_state(MOTION_STAT_RUNS)
+    sw = SimWorld(Scenario(world=world, motion=motion), [int(s) for s in seeds])
+    steps = [sw.pos.copy()]
+    for t in range(world.epochs):
+        sw._move(t)
+        steps.append(sw.pos.copy())
+    return _rms_change(np.stack(steps), world.dt_s)
+
+
+def _rms_change(truth: np.ndarray, dt_s: float) -> float:
+    """RMS of the second difference of positions (T, ..., 3) over dt (m/s); NaN when fewer than
+    three positions."""
+    change = np.diff(truth, n=2, axis=0) / dt_s
+    return float(np.sqrt(np.mean(change**2))) if change.size else math.nan

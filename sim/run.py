@@ -20,15 +20,16 @@ import numpy as np
 
 import fg_refine as fr
 
-from .epoch import Epoch, SimWorld
-from .scenario import Scenario
+from .bound import POSTERIOR_BOUND_MAX_UAVS, PosteriorBound
+from .epoch import Epoch, SimWorld, motion_rms_mps
+from .scenario import CENTRALIZED_PRESETS, Scenario
 from .world import range_sigma
 
 if TYPE_CHECKING:  # pandas is imported where a frame is made: pool workers start without it
     import pandas as pd
 
 __all__ = ["run", "run_many_lockstep", "run_many_arrays", "frame_of", "COLUMNS", "BACKENDS",
-           "node_config", "footprint", "check_footprint"]
+           "node_config", "footprint", "check_footprint", "check_backend", "platform_accel_sigma"]
 
 #: Estimator backends of the run loop.
 BACKENDS = ("gtsam", "batch")
@@ -70,6 +71,10 @@ COLUMNS = {
                      "positions exact (inf when that information is singular)",
     "crlb_nbunc_trace_m2": "the same with each range variance grown by the neighbour's "
                            "broadcast covariance on the line of sight, sigma^2 + u^T Sigma_j u",
+    "pcrlb_trace_m2": "trace of the posterior Cramer-Rao bound of this UAV's position over time "
+                      "(sim.bound): every honest fix and every range among honest UAVs up to "
+                      "this epoch, and the motion, at the true states, for the whole swarm "
+                      "jointly (NaN above sim.bound.POSTERIOR_BOUND_MAX_UAVS UAVs)",
 }
 #: The mode column's names by code: fg_refine.MODES, then "" (code -1) for a UAV without a node.
 _MODE_NAMES = np.array([*fr.MODES, ""], dtype=object)
@@ -125,9 +130,10 @@ def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario)
     return out[0], out[1]
 
 
-#: Measured cost of one UAV-epoch (docs/benchmarks.md, 2 cores): seconds by engine, and bytes
-#: of the tidy arrays plus the epoch's working arrays per candidate message.
-SECONDS_PER_UAV_EPOCH = {"batch": 1e-5, "gtsam": 5e-4}
+#: Measured cost of one UAV-epoch (docs/benchmarks.md, 2 cores): seconds by engine (the node's
+#: two, and the centralized presets' smoother), and bytes of the tidy arrays plus the epoch's
+#: working arrays per candidate message.
+SECONDS_PER_UAV_EPOCH = {"batch": 1e-5, "gtsam": 5e-4, "centralized": 2.5e-3}
 BYTES_PER_UAV_EPOCH = 8 * len(COLUMNS)
 BYTES_PER_MESSAGE = 1200
 
@@ -147,8 +153,21 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
     heard = max(1.0, min(n - 1.0, share * n))
     uav_epochs = float(runs) * w.epochs * n
     per_epoch = float(runs) * n * (3.0 * heard * BYTES_PER_MESSAGE + (n * 24.0 if n <= 200 else 0))
+    engine = "centralized" if scenario.refine.preset in CENTRALIZED_PRESETS else backend
     return (uav_epochs * BYTES_PER_UAV_EPOCH + per_epoch,
-            uav_epochs * SECONDS_PER_UAV_EPOCH[backend] * (1.0 + heard / 3.0))
+            uav_epochs * SECONDS_PER_UAV_EPOCH[engine] * (1.0 + heard / 3.0))
+
+
+def check_backend(scenario: Scenario, backend: str) -> None:
+    """Refuse a backend the scenario's estimator cannot honour: ``backend`` picks the per-UAV
+    node's solver engine, and a centralized preset runs no node."""
+    if backend not in BACKENDS:
+        raise fr.FgRefineError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend != "batch" and scenario.refine.preset in CENTRALIZED_PRESETS:
+        raise fr.FgRefineError(
+            f"backend={backend!r} selects the per-UAV node's solver engine; preset "
+            f"{scenario.refine.preset!r} runs no node (it always solves with GTSAM's "
+            "fixed-lag smoother): leave the backend at its default")
 
 
 def check_footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> None:
@@ -245,6 +264,16 @@ class _Columns:
         out["honest"][:] = self.honest[:, None, :]
         out["cohort"][:] = world.cohort[:, None, :]
         self.out = out
+        self.bound = None
+        if cramer_rao and n <= POSTERIOR_BOUND_MAX_UAVS:
+            sc = world.scenario
+            # the initial states' true errors: N(0, s^2) on every axis (their reported
+            # covariance claims (1.5 s)^2 vertically)
+            true_initial = world.scale[..., None, None] ** 2 * np.eye(3)
+            accel = platform_accel_sigma(sc, world.world) if world.world is not None \
+                else sc.motion.accel_sigma_mps / sc.world.dt_s  # the real, Gaussian noise
+            self.bound = PosteriorBound(true_initial, sc.motion.init_speed_sigma_mps, accel,
+                                        sc.world.dt_s, fr.config.KINEMATIC_SIGMA_M)
 
     def _counts(self, o, ids: np.ndarray, total: str, bad: str) -> None:
         """How many of each row's ids (-1 pads) there are, and how many are malicious."""
@@ -272,20 +301,50 @@ class _Columns:
             o[f"truth_{c}"][:] = pos[..., axis]
             o[f"local_{c}"][:] = np.where(ep.available, ep.fix_pos[..., axis], np.nan)
             o[f"baseline_{c}"][:] = ep.baseline[..., axis]
-            o[f"refined_{c}"][:] = np.where(h, ref_pos[..., axis], np.nan)
         o["local_err"][:] = np.where(ep.available, np.linalg.norm(ep.fix_pos - pos, axis=-1),
                                      np.nan)
         o["baseline_err"][:] = np.linalg.norm(ep.baseline - pos, axis=-1)
-        o["refined_err"][:] = np.where(h, np.linalg.norm(ref_pos - pos, axis=-1), np.nan)
-        o["refined_trace_m2"][:] = np.where(h, np.trace(ref_cov, axis1=-2, axis2=-1), np.nan)
+        self._refined(o, pos, ref_pos, ref_cov)
         o["n_neighbours"][:] = ep.n_heard
         o["n_used"][:] = np.where(h, step.n_used.reshape(r_count, n), np.nan)
         self._counts(o, np.where(step.checked_flagged, step.checked, -1), "n_flagged",
                      "n_flagged_malicious")
         self._counts(o, step.checked, "n_selected", "n_selected_malicious")
-        o["refined_nees"][:] = np.where(h, _nees(ref_pos - pos, ref_cov, h), np.nan)
         if self.cramer_rao:
             self._crlb(o, ep, step.selected, broadcast_cov)
+        if self.bound is not None:
+            self._posterior_bound(o, ep)
+
+    def _refined(self, o, truth, ref_pos, ref_cov) -> None:
+        """The refined columns of one epoch ((R, N) views) from the estimates."""
+        h = self.honest
+        for axis, c in enumerate("xyz"):
+            o[f"refined_{c}"][:] = np.where(h, ref_pos[..., axis], np.nan)
+        o["refined_err"][:] = np.where(h, np.linalg.norm(ref_pos - truth, axis=-1), np.nan)
+        o["refined_trace_m2"][:] = np.where(h, np.trace(ref_cov, axis1=-2, axis2=-1), np.nan)
+        o["refined_nees"][:] = np.where(h, _nees(ref_pos - truth, ref_cov, h), np.nan)
+
+    def rewrite_refined(self, position: np.ndarray, covariance: np.ndarray) -> None:
+        """Every epoch's refined columns again, from (T, R * N, 3) positions and (T, R * N, 3,
+        3) covariances (the centralized smoother's, known once the last epoch is in)."""
+        r_count, n = self.honest.shape
+        for t in range(position.shape[0]):
+            o = {name: self.out[name][:, t] for name in self.out}
+            truth = np.stack([o[f"truth_{c}"] for c in "xyz"], axis=-1)
+            self._refined(o, truth, position[t].reshape(r_count, n, 3),
+                          covariance[t].reshape(r_count, n, 3, 3))
+
+    def _posterior_bound(self, o, ep: Epoch) -> None:
+        """The swarm's posterior bound (sim.bound) one epoch on: honest UAVs' fixes that are
+        not spoofed, the ranges honest UAVs measured to honest UAVs."""
+        h, n = self.honest, self.world.n
+        m = ep.messages
+        pair = ~m.malicious
+        used = ep.available & h & ~ep.own_fix_attacked
+        info = np.linalg.inv(np.where(used[..., None, None], ep.fix_cov, np.eye(3)))
+        trace = self.bound.step(ep.truth, ep.reflected, info, used, m.recv[pair] // n,
+                                m.recv[pair] % n, m.send[pair], m.sigma_m[pair])
+        o["pcrlb_trace_m2"][:] = np.where(h, trace, np.nan)
 
     def _crlb(self, o, ep: Epoch, selected: np.ndarray, broadcast_cov: np.ndarray) -> None:
         h, mal = self.honest, self.world.malicious
@@ -331,8 +390,6 @@ def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 
     attackers over the same recording."""
     if not isinstance(scenario, Scenario):
         raise fr.FgRefineError(f"scenario must be a sim.Scenario, got {scenario!r}")
-    if backend not in BACKENDS:
-        raise fr.FgRefineError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     seeds = [_check_seed(s) for s in seeds]
     if not seeds:
         raise fr.FgRefineError("seeds must not be empty")
@@ -341,27 +398,78 @@ def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 
         raise fr.FgRefineError(
             f"the recorded world has truth of shape {world.truth.shape}; the scenario's world "
             f"section asks for ({w.epochs}, {w.n_uavs}, 3) (epochs, n_uavs, 3)")
+    check_backend(scenario, backend)
     check_footprint(scenario, len(seeds), backend)
     sw = SimWorld(scenario, seeds, world, messages, run_offset)
-    config = node_config(scenario)
-    b = sw.r_count * sw.n
-    nodes = fr.SwarmNodes(config, sw.initial.reshape(b, 3), sw.initial_cov.reshape(b, 3, 3),
-                          id_space=sw.n, engine=backend)
+    estimator = _Estimator(scenario, sw, backend)
     columns = _Columns(sw, seeds, w.epochs, run_offset, cramer_rao)
     honest = columns.honest
     broadcast_pos, broadcast_cov = sw.initial.copy(), sw.initial_cov.copy()
-    vel_cov = np.broadcast_to(scenario.fixes.velocity_sigma_mps**2 * np.eye(3), (b, 3, 3))
     for t in range(w.epochs):
         ep = sw.epoch(t, broadcast_pos, broadcast_cov)
-        # malicious rows have no candidates: they keep their prior and cost nothing
-        step = nodes.step(ep.available.reshape(b), ep.fix_pos.reshape(b, 3),
-                          ep.fix_cov.reshape(b, 3, 3), np.full(b, ep.low_confidence),
-                          _candidates(ep, b, config.reads_reported_covariance), now=ep.now,
-                          velocity=ep.measured_vel,
-                          velocity_cov=None if ep.measured_vel is None else vel_cov)
+        step = estimator.step(ep)
         columns.write(ep, step, broadcast_cov)
         broadcast_pos = np.where(honest[..., None], step.position.reshape(broadcast_pos.shape),
                                  broadcast_pos)
         broadcast_cov = np.where(honest[..., None, None],
                                  step.covariance.reshape(broadcast_cov.shape), broadcast_cov)
+    if estimator.smoother:
+        columns.rewrite_refined(*estimator.smoothed())
     return columns.out
+
+
+def platform_accel_sigma(scenario: Scenario, world=None) -> float:
+    """sigma_a (m/s^2) of the platform's real motion, walls included (sim.epoch.motion_rms_mps
+    over dt; the stated accel_sigma_mps where too few epochs show it): the centre's motion
+    model and the posterior bound's."""
+    rms = motion_rms_mps(scenario, world)
+    if not math.isfinite(rms):
+        rms = scenario.motion.accel_sigma_mps
+    return rms / scenario.world.dt_s
+
+
+class _Estimator:
+    """What refines the swarm each epoch: one fg_refine.SwarmNodes row per UAV of every run (the
+    node presets; ``backend`` its solver engine), or fg_refine.CentralizedSwarm (the centralized
+    presets: one ISAM2 per run over all its UAVs, fed every fix, the malicious UAVs' claimed fixes
+    among them, and every range an honest UAV measured)."""
+
+    def __init__(self, scenario: Scenario, sw: SimWorld, backend: str) -> None:
+        self.sw, self.b = sw, sw.r_count * sw.n
+        b = self.b
+        initial, initial_cov = sw.initial.reshape(-1, 3), sw.initial_cov.reshape(-1, 3, 3)
+        self.vel_cov = np.broadcast_to(scenario.fixes.velocity_sigma_mps**2 * np.eye(3),
+                                       (b, 3, 3))
+        self.central = scenario.refine.preset in CENTRALIZED_PRESETS
+        self.smoother = scenario.refine.preset == "centralized-smoother"
+        if self.central:
+            config = scenario.refine.centralized_config(platform_accel_sigma(scenario, sw.world),
+                                                        scenario.motion.init_speed_sigma_mps)
+            self.nodes = fr.CentralizedSwarm(config, initial, initial_cov, id_space=sw.n,
+                                             default_dt_s=scenario.world.dt_s)
+            self.with_covariance = False
+        else:
+            config = node_config(scenario)
+            self.nodes = fr.SwarmNodes(config, initial, initial_cov, id_space=sw.n,
+                                       engine=backend)
+            self.with_covariance = config.reads_reported_covariance
+
+    def step(self, ep: Epoch) -> fr.SwarmStep:
+        b = self.b
+        cand = _candidates(ep, b, self.with_covariance)
+        vel_cov = None if ep.measured_vel is None else self.vel_cov
+        if not self.central:  # malicious rows have no candidates: they keep their prior
+            return self.nodes.step(ep.available.reshape(b), ep.fix_pos.reshape(b, 3),
+                                   ep.fix_cov.reshape(b, 3, 3), np.full(b, ep.low_confidence),
+                                   cand, now=ep.now, velocity=ep.measured_vel,
+                                   velocity_cov=vel_cov)
+        bad = self.sw.malicious  # their claimed fixes are what they broadcast
+        available = ep.available | bad
+        fix_pos = np.where(bad[..., None], ep.lie_pos, ep.fix_pos)
+        fix_cov = np.where(bad[..., None, None], ep.lie_cov, ep.fix_cov)
+        return self.nodes.step(available.reshape(b), fix_pos.reshape(b, 3),
+                               fix_cov.reshape(b, 3, 3), cand, now=ep.now,
+                               velocity=ep.measured_vel, velocity_cov=vel_cov)
+
+    def smoothed(self):
+        return self.nodes.smoothed()

@@ -29,6 +29,7 @@ __all__ = [
     "ATTACKS",
     "OWN_FIX_ATTACKS",
     "PRESETS",
+    "CENTRALIZED_PRESETS",
 ]
 
 #: Adversary models the simulator knows (see sim/adversary.py for each model).
@@ -37,8 +38,12 @@ ATTACKS = ("spoofing", "covariance-lie", "range-enlarge", "range-reduce", "collu
 #: The attacks on the victims' own fixes (sim/adversary.py): ``fraction`` is then the share of
 #: UAVs that are victims, and no UAV is malicious.
 OWN_FIX_ATTACKS = ("gnss-drift", "gnss-jump", "gnss-regional", "gnss-denied")
-#: Refinement presets: the published method and this toolkit's default.
-PRESETS = ("paper", "default")
+#: Refinement presets: the published method, this toolkit's default (both per-UAV nodes) and the
+#: centralized reference (fg_refine.centralized: one ISAM2 filter over the swarm, or the smoother
+#: of its whole graph).
+PRESETS = ("paper", "default", "centralized", "centralized-smoother")
+#: The presets that run the centre instead of a node per UAV.
+CENTRALIZED_PRESETS = ("centralized", "centralized-smoother")
 
 
 class ScenarioError(FgRefineError):
@@ -316,6 +321,8 @@ def _check_type(key: str, value: Any, hint: Any) -> Any:
 def _refine_post_init(self) -> None:
     _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
     _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
+    if self.preset in CENTRALIZED_PRESETS:
+        _refuse_node_keys(self)
     for key, (_, _, hint) in REFINE_KEYS.items():
         value = getattr(self, key)
         if value is not None:
@@ -324,6 +331,28 @@ def _refine_post_init(self) -> None:
         self.node_config(Links(), 1.0)
     except FgRefineError as exc:
         raise ScenarioError(f"refine: {exc}") from None
+
+
+def _refuse_node_keys(self) -> None:
+    """The centre runs no per-UAV node: a [refine] key of the node is an error naming it."""
+    given = [key for key in REFINE_KEYS if getattr(self, key) is not None]
+    if not self.trust:
+        given.insert(0, "trust")
+    if given:
+        raise ScenarioError(
+            f"refine.{given[0]} is an option of the per-UAV node; preset {self.preset!r} runs "
+            "none (the centre weighs every range itself: leave it out)")
+
+
+def _centralized_config(self, accel_sigma_mps2: float, speed_sigma_mps: float):
+    """The centre's models (fg_refine.CentralizedConfig) for a centralized preset, given the
+    platform's motion (sim.run derives both from the world), the smoother for
+    centralized-smoother."""
+    import fg_refine as fr
+
+    return fr.CentralizedConfig(accel_sigma_mps2=accel_sigma_mps2,
+                                speed_sigma_mps=speed_sigma_mps,
+                                smoother=self.preset == "centralized-smoother")
 
 
 def _node_config(self, links: Links, dt_s: float):
@@ -388,6 +417,7 @@ Refine = make_dataclass(
     + [(key, hint | None, field(default=None)) for key, (_, _, hint) in REFINE_KEYS.items()],
     frozen=True,
     namespace={"__post_init__": _refine_post_init, "node_config": _node_config,
+               "centralized_config": _centralized_config,
                "__module__": __name__, "__doc__": _REFINE_DOC})
 
 

@@ -136,8 +136,11 @@ def test_efficiency_by_hand():
     rows = pd.DataFrame({"epoch": [0, 0, 0], "honest": [True, True, True],
                          "refined_err": [3.0, 4.0, 100.0],
                          "crlb_trace_m2": [4.0, 16.0, np.inf],
-                         "crlb_nbunc_trace_m2": [9.0, 16.0, np.inf]})
+                         "crlb_nbunc_trace_m2": [9.0, 16.0, np.inf],
+                         "pcrlb_trace_m2": [1.0, 4.0, np.nan]})
     out = m.efficiency_by_epoch(rows).iloc[0]
+    assert out["pcrlb_m"] == pytest.approx(np.sqrt(2.5))     # NaN rows have no bound
+    assert out["ratio_pcrlb"] == pytest.approx(np.sqrt(12.5) / np.sqrt(2.5))
     assert out["count"] == 2                                   # the infinite bound is left out
     assert out["rmse_m"] == pytest.approx(np.sqrt(12.5))
     assert out["crlb_m"] == pytest.approx(np.sqrt(10.0))

@@ -177,7 +177,7 @@ def test_crlb_of_a_single_uav_by_hand():
 def test_skipping_the_bounds_changes_nothing_else(paper_run):
     rows, _ = paper_run
     quick = sim.run(sim.Scenario.paper(), SEED, cramer_rao=False)
-    bound_cols = ["crlb_trace_m2", "crlb_nbunc_trace_m2"]
+    bound_cols = ["crlb_trace_m2", "crlb_nbunc_trace_m2", "pcrlb_trace_m2"]
     assert quick[bound_cols].isna().all().all()
     pd.testing.assert_frame_equal(quick.drop(columns=bound_cols), rows.drop(columns=bound_cols))
 

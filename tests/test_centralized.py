@@ -1,0 +1,314 @@
+"""The centralized reference (fg_refine.centralized and the centralized presets of sim): held to
+a Kalman filter written here, to its own smoother, to its own model's statistics, to its errors."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import fg_refine as fr
+import sim
+from fg_refine.centralized import KINEMATIC_SIGMA_M
+from fg_refine.node import Candidates
+from sim.epoch import SimWorld, motion_rms_mps
+
+
+def _no_ranges(b: int) -> Candidates:
+    return Candidates(np.full((b, 1), -1), np.zeros((b, 1, 3)), np.zeros((b, 1)),
+                      np.ones((b, 1)), np.zeros((b, 1)), np.zeros((b, 1)))
+
+
+def _kalman(p0, cov0, speed_sigma, accel_sigma, dt, fixes, fix_cov):
+    """The centre's motion model as a textbook Kalman filter on x = (p, v): v' = v + a dt,
+    p' = p + dt v' + w (w the kinematic relation's sigma); a fix measures p."""
+    f = np.block([[np.eye(3), dt * np.eye(3)], [np.zeros((3, 3)), np.eye(3)]])
+    g = np.vstack([dt * np.eye(3), np.eye(3)])
+    q = (accel_sigma * dt) ** 2 * g @ g.T
+    q[:3, :3] += KINEMATIC_SIGMA_M**2 * np.eye(3)
+    x = np.concatenate([p0, np.zeros(3)])
+    p = np.zeros((6, 6))
+    p[:3, :3], p[3:, 3:] = cov0, speed_sigma**2 * np.eye(3)
+    h = np.hstack([np.eye(3), np.zeros((3, 3))])
+    out = []
+    for z in fixes:
+        x, p = f @ x, f @ p @ f.T + q
+        s = h @ p @ h.T + fix_cov
+        k = p @ h.T @ np.linalg.inv(s)
+        x, p = x + k @ (z - h @ x), (np.eye(6) - k @ h) @ p
+        out.append((x[:3].copy(), p[:3, :3].copy()))
+    return out
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(0.1, 2.0), st.floats(0.5, 3.0), st.floats(0.5, 2.0),
+       st.lists(st.floats(-0.5, 0.5), min_size=9, max_size=9))
+def test_one_uav_with_fixes_is_the_kalman_filter(accel, fix_sigma, dt, wiggle):
+    """Without ranges and with fixes inside Huber's quadratic zone the centre is linear-Gaussian:
+    its ISAM2 estimate and marginal equal a Kalman filter's of the same model."""
+    cfg = fr.CentralizedConfig(accel_sigma_mps2=accel, speed_sigma_mps=1.0)
+    cov0 = np.diag([1.0, 1.0, 2.25])
+    centre = fr.CentralizedSwarm(cfg, np.zeros((1, 3)), cov0[None], id_space=1,
+                                 default_dt_s=dt)
+    fix_cov = fix_sigma**2 * np.eye(3)
+    fixes = [0.1 * fix_sigma * np.array(wiggle[3 * k:3 * k + 3]) for k in range(3)]
+    expected = _kalman(np.zeros(3), cov0, 1.0, accel, dt, fixes, fix_cov)
+    for z, (mean, cov) in zip(fixes, expected, strict=True):
+        got = centre.step([True], z[None], fix_cov[None], _no_ranges(1))
+        np.testing.assert_allclose(got.position[0], mean, atol=1e-9)
+        np.testing.assert_allclose(got.covariance[0], cov, rtol=1e-7, atol=1e-10)
+
+
+def test_a_missing_fix_is_the_prediction():
+    """Hand-computed: at rest with exact state, one step without a fix grows the position's
+    variance by (sigma_a dt)^2 dt^2 + sigma_v^2 dt^2 + the kinematic variance."""
+    cfg = fr.CentralizedConfig(accel_sigma_mps2=0.5, speed_sigma_mps=2.0)
+    centre = fr.CentralizedSwarm(cfg, np.array([[1.0, 2.0, 3.0]]), np.eye(3)[None] * 4.0,
+                                 id_space=1)
+    got = centre.step([False], np.zeros((1, 3)), np.eye(3)[None], _no_ranges(1))
+    np.testing.assert_allclose(got.position[0], [1.0, 2.0, 3.0], atol=1e-12)
+    expected = 4.0 + 2.0**2 + 0.5**2 + KINEMATIC_SIGMA_M**2
+    np.testing.assert_allclose(np.diag(got.covariance[0]), [expected] * 3, rtol=1e-9)
+    assert got.mode[0] == fr.node.MODE_CODES["loss"]
+
+
+def _swarm(seed: int, n: int = 4, epochs: int = 8, box: float = 30.0):
+    """A small swarm moving by the centre's own model, with fixes for some and ranges among all
+    pairs: (truth (T, n, 3), fixes, fix covariances, available, candidates per epoch)."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0, box, (n, 3))
+    v = rng.normal(0, 1.0, (n, 3))
+    sig = rng.uniform(1.0, 3.0, n)
+    cov = sig[:, None, None] ** 2 * np.eye(3)
+    truth, fixes, available, cands = [], [], [], []
+    initial = p + rng.normal(0, 1, (n, 3)) * sig[:, None]
+    for _ in range(epochs):
+        v = v + rng.normal(0, 0.3, (n, 3))
+        p = p + v + rng.normal(0, KINEMATIC_SIGMA_M, (n, 3))
+        truth.append(p.copy())
+        fixes.append(p + rng.normal(0, 1, (n, 3)) * sig[:, None])
+        available.append(rng.random(n) > 0.3)
+        ids = np.array([[j for j in range(n) if j != i] for i in range(n)])
+        d = np.linalg.norm(p[:, None] - p[ids], axis=-1)
+        sigma = 0.5 + 0.02 * d
+        cands.append(Candidates(ids, np.zeros((n, n - 1, 3)), d + rng.normal(0, 1, d.shape) *
+                                sigma, sigma, np.ones_like(d), np.zeros_like(d)))
+    return np.array(truth), fixes, cov, available, cands, initial, sig
+
+
+def test_filter_at_the_last_epoch_is_the_smoother_there():
+    """Both condition on every measurement at the last epoch: with a window longer than the run
+    (nothing marginalised) the filter's estimate of it and the smoother's are one optimum."""
+    truth, fixes, cov, available, cands, initial, sig = _swarm(3)
+    cfg = fr.CentralizedConfig(accel_sigma_mps2=0.3, smoother=True, lag_s=1e9)
+    centre = fr.CentralizedSwarm(cfg, initial, np.stack([s**2 * np.eye(3) for s in sig]),
+                                 id_space=4)
+    for t in range(len(truth)):
+        last = centre.step(available[t], fixes[t], cov, cands[t], now=float(t))
+    pos, pcov = centre.smoothed()
+    assert pos.shape == (len(truth), 4, 3) and pcov.shape == (len(truth), 4, 3, 3)
+    # Levenberg-Marquardt stops at a relative cost decrease of 1e-5: millimetres apart
+    np.testing.assert_allclose(pos[-1], last.position, atol=5e-3)
+    np.testing.assert_allclose(pcov[-1], last.covariance, rtol=1e-2, atol=1e-3)
+
+
+def test_the_window_marginalises_without_losing_the_answer():
+    """A 3 s window against the whole past on the same swarm: the marginalised states' priors
+    (linearised where they left the window) keep every estimate within a fifth of its own
+    standard deviation of the full answer, and its covariance within 10 %."""
+    truth, fixes, cov, available, cands, initial, sig = _swarm(4, epochs=10)
+    cov0 = np.stack([s**2 * np.eye(3) for s in sig])
+    short = fr.CentralizedSwarm(fr.CentralizedConfig(lag_s=3.0), initial, cov0, id_space=4)
+    full = fr.CentralizedSwarm(fr.CentralizedConfig(lag_s=1e9), initial, cov0, id_space=4)
+    for t in range(len(truth)):
+        a = short.step(available[t], fixes[t], cov, cands[t], now=float(t))
+        b = full.step(available[t], fixes[t], cov, cands[t], now=float(t))
+        d = a.position - b.position
+        assert np.einsum("bi,bij,bj->b", d, np.linalg.inv(b.covariance), d).max() < 0.2**2
+        np.testing.assert_allclose(np.trace(a.covariance, axis1=1, axis2=2),
+                                   np.trace(b.covariance, axis1=1, axis2=2), rtol=0.1)
+
+
+def test_consistent_under_its_own_model():
+    """Truth drawn from the centre's model: the NEES of its filtered estimates averages 3
+    (chi-square, 3 dof) within the 99 % band of 40 runs x 8 epochs x 4 UAVs."""
+    nees = []
+    for seed in range(40):
+        truth, fixes, cov, available, cands, initial, sig = _swarm(seed)
+        cfg = fr.CentralizedConfig(accel_sigma_mps2=0.3)
+        centre = fr.CentralizedSwarm(cfg, initial, np.stack([s**2 * np.eye(3) for s in sig]),
+                                     id_space=4)
+        for t in range(len(truth)):
+            got = centre.step(available[t], fixes[t], cov, cands[t], now=float(t))
+            err = got.position - truth[t]
+            nees.extend(np.einsum("bi,bij,bj->b", err, np.linalg.inv(got.covariance), err))
+    k = len(nees)
+    half = 2.58 * math.sqrt(2 * 3 / k) * 3  # normal approximation of chi2(3 k) / k
+    assert abs(np.mean(nees) - 3.0) < half + 0.15, np.mean(nees)
+
+
+def test_swarms_are_independent():
+    """Two swarms stepped together give each what it gives alone (rows // id_space)."""
+    a = _swarm(1)
+    b = _swarm(2)
+    cfg = fr.CentralizedConfig()
+    cov0 = [np.stack([s**2 * np.eye(3) for s in x[6]]) for x in (a, b)]
+    both = fr.CentralizedSwarm(cfg, np.vstack([a[5], b[5]]), np.vstack(cov0), id_space=4)
+    alone = fr.CentralizedSwarm(cfg, b[5], cov0[1], id_space=4)
+    for t in range(3):
+        ca, cb = a[4][t], b[4][t]
+        joined = Candidates(*(np.concatenate([getattr(ca, f), getattr(cb, f)])
+                              for f in ("ids", "position", "range", "sigma", "quality", "stamp")))
+        got = both.step(np.concatenate([a[3][t], b[3][t]]), np.vstack([a[1][t], b[1][t]]),
+                        np.vstack([a[2], b[2]]), joined)
+        ref = alone.step(b[3][t], b[1][t], b[2], cb)
+        np.testing.assert_allclose(got.position[4:], ref.position, atol=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"accel_sigma_mps2": 0.0}, "accel_sigma_mps2"),
+    ({"speed_sigma_mps": -1.0}, "speed_sigma_mps"),
+    ({"unreported_sigma_m": math.inf}, "unreported_sigma_m"),
+    ({"smoother": 1}, "smoother"),
+])
+def test_config_refuses_bad_values(kwargs, match):
+    with pytest.raises(fr.FgRefineError, match=match):
+        fr.CentralizedConfig(**kwargs)
+
+
+def test_bad_inputs_are_refused():
+    with pytest.raises(fr.FgRefineError, match="multiple of id_space"):
+        fr.CentralizedSwarm(None, np.zeros((3, 3)), np.stack([np.eye(3)] * 3), id_space=2)
+    with pytest.raises(fr.FgRefineError, match="finite initial state"):
+        fr.CentralizedSwarm(None, np.full((1, 3), np.nan), np.eye(3)[None], id_space=1)
+    centre = fr.CentralizedSwarm(None, np.zeros((1, 3)), np.eye(3)[None], id_space=1)
+    with pytest.raises(fr.FgRefineError, match="smoother=True"):
+        centre.smoothed()
+    centre.step([True], np.zeros((1, 3)), np.eye(3)[None], _no_ranges(1), now=1.0)
+    with pytest.raises(fr.FgRefineError, match="now must increase"):
+        centre.step([True], np.zeros((1, 3)), np.eye(3)[None], _no_ranges(1), now=1.0)
+    with pytest.raises(fr.FgRefineError, match="CentralizedConfig"):
+        fr.CentralizedSwarm(fr.NodeConfig(), np.zeros((1, 3)), np.eye(3)[None], id_space=1)
+
+
+# --- the centralized presets in the simulator -------------------------------------------------
+
+def _scenario(preset: str, fraction: float = 0.0, epochs: int = 14) -> sim.Scenario:
+    return sim.Scenario.paper().with_(world={"epochs": epochs}, adversary={"fraction": fraction},
+                                      refine={"preset": preset})
+
+
+def test_node_options_are_refused_naming_them():
+    with pytest.raises(sim.ScenarioError, match=r"refine\.kernel .*'centralized'"):
+        _scenario("centralized").with_(refine={"preset": "centralized", "kernel": "huber"})
+    with pytest.raises(sim.ScenarioError, match=r"refine\.trust .*centralized-smoother"):
+        _scenario("centralized-smoother").with_(refine={"preset": "centralized-smoother",
+                                                        "trust": False})
+    with pytest.raises(fr.FgRefineError, match="backend='gtsam'.*'centralized'"):
+        sim.run_many_arrays(_scenario("centralized"), [1], backend="gtsam")
+
+
+def test_the_centre_sees_the_attackers_claimed_fixes():
+    """A spoofer's fix, to the centre, is what it broadcasts (the messages' reported position)
+    with no covariance (it reports none)."""
+    sc = _scenario("centralized", 0.2)
+    world = SimWorld(sc, [5])
+    ep = world.epoch(0, world.initial.copy(), world.initial_cov.copy())
+    bad = ep.messages.malicious
+    assert bad.any()
+    np.testing.assert_array_equal(ep.messages.rep_pos[bad],
+                                  ep.lie_pos[0, ep.messages.send[bad]])
+    assert np.isnan(ep.lie_cov[0, world.malicious[0]]).all()
+
+
+def test_spoofers_do_not_drag_the_centre():
+    """Not told who lies, the centre's honest error with 20 % spoofers stays within 1.1x of the
+    same seeds' attack-free error after cold start (the issue's target, here on 12 runs)."""
+    seeds = list(range(40, 52))
+
+    def post(fraction):
+        out = sim.run_many_arrays(_scenario("centralized", fraction), seeds, cramer_rao=False)
+        keep = out["honest"].astype(bool) & (out["epoch"] >= 10)
+        return np.nanmean(out["refined_err"][keep])
+
+    assert post(0.2) <= 1.1 * post(0.0)
+
+
+def test_the_smoother_rewrites_every_epoch_and_ends_at_the_filter():
+    seeds = [7, 8]
+    filt = sim.run_many_arrays(_scenario("centralized"), seeds, cramer_rao=False)
+    smooth = sim.run_many_arrays(_scenario("centralized-smoother"), seeds, cramer_rao=False)
+    # the same last epoch up to the window's linearised marginals (10 s window)
+    np.testing.assert_allclose(smooth["refined_x"][:, -1], filt["refined_x"][:, -1], atol=0.2)
+    early = slice(0, 10)
+    assert np.nanmean(smooth["refined_err"][:, early]) < 0.8 * np.nanmean(
+        filt["refined_err"][:, early])
+    np.testing.assert_allclose(smooth["refined_err"], np.sqrt(sum(
+        (smooth[f"refined_{c}"] - smooth[f"truth_{c}"]) ** 2 for c in "xyz")), atol=1e-12)
+
+
+def test_motion_rms_counts_the_walls():
+    """The world's real motion varies more than its N(0, 0.2^2) velocity steps: reflections at
+    the walls; without walls (a box far larger than the motion) it is the stated 0.2 m/s."""
+    sc = sim.Scenario.paper()
+    assert 0.3 < motion_rms_mps(sc) < 0.6
+    far = sc.with_(world={"box_m": 1e6}, motion={"speed_clip_mps": 1e3})
+    assert abs(motion_rms_mps(far) - 0.2) < 0.01
+
+
+# --- the swarm's posterior bound (sim.bound) ---------------------------------------------------
+
+def _bound(n=1):
+    from sim.bound import PosteriorBound
+    return PosteriorBound(np.repeat((np.eye(3) * 4.0)[None, None], n, axis=1), 1.0, 0.3, 1.0,
+                          KINEMATIC_SIGMA_M)
+
+
+def test_bound_of_one_uav_with_fixes_is_the_kalman_covariance():
+    """Second path: no ranges, a fix every epoch: the bound's recursion is the Kalman filter's
+    covariance of the same model (the one the centre's test filter uses)."""
+    bound = _bound()
+    fix_cov = np.diag([1.0, 2.0, 3.0])
+    expected = _kalman(np.zeros(3), 4.0 * np.eye(3), 1.0, 0.3, 1.0, [np.zeros(3)] * 4, fix_cov)
+    none = np.zeros(0, dtype=int)
+    for _, cov in expected:
+        trace = bound.step(np.zeros((1, 1, 3)), np.zeros((1, 1, 3), dtype=bool),
+                           np.linalg.inv(fix_cov)[None, None], np.ones((1, 1), dtype=bool),
+                           none, none, none, np.zeros(0))
+        assert trace[0, 0] == pytest.approx(np.trace(cov), rel=1e-10)
+
+
+def test_bound_ranges_and_reflections():
+    """A range only adds information (the bound falls); a reflection flips signs only, which a
+    lone UAV's bound does not see, but a ranged pair's does."""
+    truth = np.array([[[0.0, 0.0, 0.0], [10.0, 3.0, -2.0]]])
+    info = np.repeat(np.eye(3)[None, None], 2, axis=1)
+    used = np.ones((1, 2), dtype=bool)
+    flat = np.zeros((1, 2, 3), dtype=bool)
+    rng_args = (np.array([0]), np.array([0]), np.array([1]), np.array([0.7]))
+    none = (np.zeros(0, dtype=int),) * 3 + (np.zeros(0),)
+    a, b = _bound(2), _bound(2)
+    for _ in range(3):
+        ta = a.step(truth, flat, info, used, *none)
+        tb = b.step(truth, flat, info, used, *rng_args)
+    assert (tb < ta - 1e-6).all()
+    c, d = _bound(2), _bound(2)
+    flip = flat.copy()
+    flip[0, 0, 0] = True
+    for k in range(3):
+        tc = c.step(truth, flip if k == 1 else flat, info, used, *none)
+        td = d.step(truth, flip if k == 1 else flat, info, used, *rng_args)
+    np.testing.assert_allclose(tc, ta, rtol=1e-12)
+    assert not np.allclose(td, tb, rtol=1e-6)
+
+
+def test_published_bound_is_below_both_estimators():
+    """On the published world the posterior bound lies under the centre's and the default's
+    errors (RMSE after cold start, 6 runs)."""
+    seeds = list(range(60, 66))
+    for preset in ("centralized", "default"):
+        out = sim.run_many_arrays(_scenario(preset, epochs=20), seeds)
+        keep = out["honest"].astype(bool) & (out["epoch"] >= 10)
+        rmse = np.sqrt(np.nanmean(out["refined_err"][keep] ** 2))
+        assert np.sqrt(np.nanmean(out["pcrlb_trace_m2"][keep])) < rmse
