@@ -76,9 +76,12 @@ def plot_ensemble(ax, epochs_df: pd.DataFrame) -> None:
 
 
 def plot_sweep(ax, table: pd.DataFrame) -> None:
-    """Paper Fig. 4: final-epoch honest error vs malicious fraction, trust vs no trust, bands."""
+    """Paper Fig. 4: final-epoch honest error vs malicious fraction, trust vs no trust, bands
+    (a centralized preset's sweep has its own arm alone, drawn as ``trust``)."""
     for arm, color, label in (("no_trust", LOCAL, "no trust"), ("trust", REFINED, "trust")):
         part = table[table["arm"] == arm].sort_values("fraction")
+        if part.empty:
+            continue
         pct = 100 * part["fraction"]
         ax.plot(pct, part["mean"], marker="o", color=color, label=label)
         ax.fill_between(pct, part["p10"], part["p90"], color=color, alpha=0.2)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from . import bench_integrity, bench_refine, bench_sweeps
+from . import bench_centralized, bench_integrity, bench_refine, bench_sweeps
 
 
 def main() -> int:
     bench_refine.main([])
     print()
     bench_integrity.main([])
+    print()
+    bench_centralized.main([])
     print()
     for what in ("reproduce", "parallel", "scaling"):
         bench_sweeps.main([what])

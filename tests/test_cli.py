@@ -115,6 +115,8 @@ def test_config_and_preset(tmp_path):
         (["frobnicate"], "invalid choice: 'frobnicate'"),
         (["run", "--preset", "best"], "invalid choice: 'best'"),
         (["run", "--config", "does-not-exist.toml"], "cannot read scenario file"),
+        (["run", "--preset", "centralized", "--backend", "gtsam"],
+         "backend='gtsam' selects the per-UAV node's solver engine"),
     ],
 )
 def test_bad_arguments_one_line_exit_2(tmp_path, args, needle):
@@ -223,6 +225,24 @@ def test_compare_writes_one_column_per_variant(tmp_path):
     assert 0 <= values.loc["cohort_cold_better_pct", "motion"] <= 100
     res = fg("compare", "--presets", "best", "--out", str(tmp_path))
     assert res.returncode == 2 and "unknown preset 'best'" in res.stderr
+
+
+def test_compare_takes_the_centralized_presets(tmp_path):
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[world]\nepochs = 12\n[adversary]\nfraction = 0.0\n")
+    res = fg("compare", "--presets", "default,centralized", "--config", str(cfg), "--runs", "2",
+             "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    t = pd.read_csv(tmp_path / "compare.csv").set_index("metric")
+    assert list(t.columns) == ["meaning", "default", "centralized"]
+    # the centre flags nobody: detection has no value, not a zero
+    assert np.isnan(t.loc["recall_final", "centralized"])
+    assert t.loc["rmse_over_pcrlb_post", "centralized"] > 1.0    # the bound holds
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[refine]\npreset = "centralized"\nkernel = "huber"\n')
+    res = fg("run", "--config", str(bad), "--out", str(tmp_path))
+    assert res.returncode == 2 and "refine.kernel is an option of the per-UAV node" in \
+        res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
 def test_parquet_tables_have_the_csv_columns_and_dtypes(tmp_path):
