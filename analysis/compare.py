@@ -24,7 +24,7 @@ from .experiments import (
 )
 from .ownfix import own_fix_measures
 
-__all__ = ["compare", "compare_presets", "COMPARE_METRICS"]
+__all__ = ["compare", "compare_presets", "gap_by_epoch", "COMPARE_METRICS", "GAP_COLUMNS"]
 
 #: The rows of the comparison table, in order, with what each is.
 COMPARE_METRICS = {
@@ -160,3 +160,40 @@ def compare_presets(base: sim.Scenario, presets: Sequence[str] = ("paper", "defa
     table = compare(variants, runs, seed, attack, options, progress)
     table.insert(1, "meaning", [COMPARE_METRICS[k] for k in table["metric"]])
     return table
+
+
+#: The columns of :func:`gap_by_epoch` (metres).
+GAP_COLUMNS = {
+    "epoch": "epoch index t",
+    "preset": "the preset of this row",
+    "refined_m": "mean over runs of the honest UAVs' mean refined error",
+    "rmse_m": "RMS refined error over every honest UAV and run",
+    "local_rmse_m": "RMS error of the honest UAVs' fixes (those that have one)",
+    "pcrlb_m": "sqrt of the mean posterior bound trace (sim.bound; NaN above its UAV limit)",
+}
+
+
+def gap_by_epoch(base: sim.Scenario, presets: Sequence[str] = ("default", "centralized"),
+                 runs: int = 100, seed: int = 0, options: RunOptions | None = None,
+                 progress: Progress = None) -> pd.DataFrame:
+    """Each preset's error per epoch on the same seeds, beside the fix's and the swarm's
+    posterior bound (``GAP_COLUMNS``; one row per epoch and preset): the table behind the gap
+    between the decentralized presets, the centralized reference and the limit."""
+    presets = [check_preset(p) for p in presets]
+    if not presets:
+        raise sim.ScenarioError("give at least one preset")
+    plans = [_Plan("rows", [("rows", base.with_(refine={"preset": p}))], run_seeds(seed, runs),
+                   "rows", lambda parts: parts["rows"]) for p in presets]
+    frames = []
+    for preset, rows in zip(presets, _execute(plans, options, progress), strict=True):
+        h = rows[rows["honest"]].copy()
+        h["sq"], h["local_sq"] = h["refined_err"] ** 2, h["local_err"] ** 2
+        per = h.groupby("epoch").agg(sq=("sq", "mean"), local_sq=("local_sq", "mean"),
+                                     bound=("pcrlb_trace_m2", "mean"))
+        means = m.honest_epoch_means(rows).groupby("epoch")["refined_err"].mean()
+        frames.append(pd.DataFrame({"epoch": per.index.to_numpy(), "preset": preset,
+                                    "refined_m": means.to_numpy(),
+                                    "rmse_m": np.sqrt(per["sq"].to_numpy()),
+                                    "local_rmse_m": np.sqrt(per["local_sq"].to_numpy()),
+                                    "pcrlb_m": np.sqrt(per["bound"].to_numpy())}))
+    return pd.concat(frames, ignore_index=True)[list(GAP_COLUMNS)]

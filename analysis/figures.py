@@ -22,6 +22,8 @@ __all__ = [
     "cold_start_figure",
     "plot_own_fix",
     "own_fix_figure",
+    "plot_gap",
+    "gap_figure",
 ]
 
 LOCAL = "tab:orange"
@@ -189,3 +191,25 @@ def own_fix_figure(epochs_df: pd.DataFrame, fraction: float | None = None) -> Fi
     attack = str(epochs_df["attack"].iloc[0])
     return _one_axes_figure(lambda ax, df: plot_own_fix(ax, df, fraction), epochs_df,
                             f"{attack}: {fraction:.0%} of the UAVs are victims")
+
+
+def plot_gap(ax, table: pd.DataFrame) -> None:
+    """Per preset the honest UAVs' RMS error over epochs (``analysis.compare.gap_by_epoch``),
+    the fix's (dashed) and the swarm's posterior Cramer-Rao bound (black): how far each method
+    is from what the swarm's data allow."""
+    for k, (preset, group) in enumerate(table.groupby("preset", sort=False)):
+        ax.plot(group["epoch"], group["rmse_m"], color=f"C{k}", marker=".", label=preset)
+    first = table[table["preset"] == table["preset"].iloc[0]]
+    ax.plot(first["epoch"], first["local_rmse_m"], color="grey", linestyle="--", label="fix")
+    ax.plot(first["epoch"], first["pcrlb_m"], color="k", linewidth=2,
+            label="posterior bound (sim.bound)")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("RMS 3D error of honest UAVs (m)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+
+
+def gap_figure(table: pd.DataFrame, title: str = "") -> Figure:
+    """:func:`plot_gap` in a figure of its own."""
+    return _one_axes_figure(plot_gap, table, title or "each method against the swarm's bound")

@@ -312,3 +312,22 @@ def test_published_bound_is_below_both_estimators():
         keep = out["honest"].astype(bool) & (out["epoch"] >= 10)
         rmse = np.sqrt(np.nanmean(out["refined_err"][keep] ** 2))
         assert np.sqrt(np.nanmean(out["pcrlb_trace_m2"][keep])) < rmse
+
+
+def test_gap_by_epoch_is_the_rows_reduced():
+    """Second path: the gap table's RMS error, fix error and bound from the tidy rows of the same
+    seeds, reduced here by hand."""
+    from analysis.compare import GAP_COLUMNS, gap_by_epoch
+    from analysis.experiments import run_seeds
+
+    base = _scenario("default", epochs=11)
+    table = gap_by_epoch(base, ["default", "centralized"], runs=2, seed=3)
+    assert list(table.columns) == list(GAP_COLUMNS) and len(table) == 22
+    rows = sim.run_many_lockstep(base.with_(refine={"preset": "centralized"}), run_seeds(3, 2))
+    h = rows[rows["honest"] & (rows["epoch"] == 10)]
+    got = table[(table["preset"] == "centralized") & (table["epoch"] == 10)].iloc[0]
+    assert got["rmse_m"] == pytest.approx(np.sqrt(np.mean(h["refined_err"] ** 2)))
+    assert got["local_rmse_m"] == pytest.approx(np.sqrt(np.nanmean(h["local_err"] ** 2)))
+    assert got["pcrlb_m"] == pytest.approx(np.sqrt(h["pcrlb_trace_m2"].mean()))
+    with pytest.raises(sim.ScenarioError, match="unknown preset"):
+        gap_by_epoch(base, ["best"], runs=1)

@@ -19,7 +19,8 @@ DATA = Path(os.environ.get("FG_REFINE_DATA",
 
 
 @pytest.mark.parametrize("name", ["01_quickstart.ipynb", "02_reproduce_paper.ipynb",
-                                  "03_real_uwb.ipynb", "04_own_fix.ipynb"])
+                                  "03_real_uwb.ipynb", "04_own_fix.ipynb",
+                                  "05_centralized.ipynb"])
 def test_notebook_runs(name, monkeypatch, tmp_path):
     if name.startswith("03") and not (DATA / "murp").is_dir():
         pytest.skip(f"real data not found at {DATA}")
@@ -34,7 +35,7 @@ def test_notebook_runs(name, monkeypatch, tmp_path):
                    resources={"metadata": {"path": str(tmp_path)}}).execute()
     outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.get("outputs", [])]
     images = [o for o in outputs if "image/png" in o.get("data", {})]
-    assert len(images) >= {"01": 1, "02": 4, "03": 3, "04": 2}[name[:2]]
+    assert len(images) >= {"01": 1, "02": 4, "03": 3, "04": 2, "05": 1}[name[:2]]
     if name.startswith("01"):
         text = "".join(o.get("text", "") for o in outputs)
         assert "flagged=[9]" in text  # the spoofer is caught
