@@ -188,12 +188,12 @@ def gap_by_epoch(base: sim.Scenario, presets: Sequence[str] = ("default", "centr
     for preset, rows in zip(presets, _execute(plans, options, progress), strict=True):
         h = rows[rows["honest"]].copy()
         h["sq"], h["local_sq"] = h["refined_err"] ** 2, h["local_err"] ** 2
-        per = h.groupby("epoch").agg(sq=("sq", "mean"), local_sq=("local_sq", "mean"),
-                                     bound=("pcrlb_trace_m2", "mean"))
+        per = h.groupby("epoch")[["sq", "local_sq"]].mean()
         means = m.honest_epoch_means(rows).groupby("epoch")["refined_err"].mean()
         frames.append(pd.DataFrame({"epoch": per.index.to_numpy(), "preset": preset,
                                     "refined_m": means.to_numpy(),
                                     "rmse_m": np.sqrt(per["sq"].to_numpy()),
                                     "local_rmse_m": np.sqrt(per["local_sq"].to_numpy()),
-                                    "pcrlb_m": np.sqrt(per["bound"].to_numpy())}))
+                                    "pcrlb_m": m.efficiency_by_epoch(rows)["pcrlb_m"]
+                                    .to_numpy()}))
     return pd.concat(frames, ignore_index=True)[list(GAP_COLUMNS)]

@@ -45,9 +45,6 @@ class ExecutorError(sim.ScenarioError):
 def make_tasks(tag: str, scenario: sim.Scenario, seeds: Sequence[int], backend: str,
                reducer: str, chunk_runs: int = DEFAULT_CHUNK_RUNS) -> list[Task]:
     """Cut ``seeds`` into chunks of ``chunk_runs`` consecutive runs."""
-    if backend not in sim.BACKENDS:
-        raise sim.ScenarioError(f"backend must be one of {', '.join(sim.BACKENDS)}, "
-                                f"got {backend!r}")
     sim.check_backend(scenario, backend)
     data = scenario.to_dict()
     return [Task(tag, data, tuple(int(s) for s in seeds[k:k + chunk_runs]), k, backend, reducer)

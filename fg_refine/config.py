@@ -488,6 +488,7 @@ class NodeConfig(_Validated):
 #: declares the published swarm's systems indeterminate (8 of 10 seeds, measured).
 KINEMATIC_SIGMA_M = 1e-2
 
+
 @dataclass(frozen=True)
 class CentralizedConfig(_Validated):
     """The centre's models.
@@ -500,8 +501,8 @@ class CentralizedConfig(_Validated):
     speed_sigma_mps : sigma_v, the prior on every velocity before the first epoch (m/s per axis).
     unreported_sigma_m : the per-axis sigma (m) given to a fix reported without a covariance.
     lag_s : the fixed-lag smoother's window (s, > 0): states older than this are marginalised,
-        so an epoch's cost stays flat. LAG_S (docs/methods.md: the window against the whole
-        past, measured).
+        so an epoch's cost stays flat (docs/methods.md: the window against the whole past,
+        measured).
     smoother : also keep what ``smoothed()`` needs (the ``centralized-smoother`` preset).
     """
 

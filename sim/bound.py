@@ -40,7 +40,7 @@ class PosteriorBound:
     def __init__(self, initial_cov: np.ndarray, speed_sigma_mps: float, accel_sigma_mps2: float,
                  dt_s: float, kinematic_sigma_m: float) -> None:
         r_count, n = initial_cov.shape[:2]
-        self.n, self.dt = n, dt_s
+        self.n = n
         self.p = np.zeros((r_count, 6 * n, 6 * n))
         for i in range(n):
             self.p[:, 3 * i:3 * i + 3, 3 * i:3 * i + 3] = initial_cov[:, i]

@@ -22,7 +22,7 @@ import fg_refine as fr
 
 from .bound import POSTERIOR_BOUND_MAX_UAVS, PosteriorBound
 from .epoch import Epoch, SimWorld, motion_rms_mps
-from .scenario import CENTRALIZED_PRESETS, Scenario
+from .scenario import CENTRALIZED_PRESETS, Scenario, ScenarioError
 from .world import range_sigma
 
 if TYPE_CHECKING:  # pandas is imported where a frame is made: pool workers start without it
@@ -162,9 +162,9 @@ def check_backend(scenario: Scenario, backend: str) -> None:
     """Refuse a backend the scenario's estimator cannot honour: ``backend`` picks the per-UAV
     node's solver engine, and a centralized preset runs no node."""
     if backend not in BACKENDS:
-        raise fr.FgRefineError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        raise ScenarioError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend != "batch" and scenario.refine.preset in CENTRALIZED_PRESETS:
-        raise fr.FgRefineError(
+        raise ScenarioError(
             f"backend={backend!r} selects the per-UAV node's solver engine; preset "
             f"{scenario.refine.preset!r} runs no node (it always solves with GTSAM's "
             "fixed-lag smoother): leave the backend at its default")
@@ -431,8 +431,8 @@ def platform_accel_sigma(scenario: Scenario, world=None) -> float:
 class _Estimator:
     """What refines the swarm each epoch: one fg_refine.SwarmNodes row per UAV of every run (the
     node presets; ``backend`` its solver engine), or fg_refine.CentralizedSwarm (the centralized
-    presets: one ISAM2 per run over all its UAVs, fed every fix, the malicious UAVs' claimed fixes
-    among them, and every range an honest UAV measured)."""
+    presets: one fixed-lag smoother per run over all its UAVs, fed every fix, the malicious
+    UAVs' claimed fixes among them, and every range an honest UAV measured)."""
 
     def __init__(self, scenario: Scenario, sw: SimWorld, backend: str) -> None:
         self.sw, self.b = sw, sw.r_count * sw.n
@@ -441,12 +441,13 @@ class _Estimator:
         self.vel_cov = np.broadcast_to(scenario.fixes.velocity_sigma_mps**2 * np.eye(3),
                                        (b, 3, 3))
         self.central = scenario.refine.preset in CENTRALIZED_PRESETS
-        self.smoother = scenario.refine.preset == "centralized-smoother"
+        self.smoother = False
         if self.central:
             config = scenario.refine.centralized_config(platform_accel_sigma(scenario, sw.world),
                                                         scenario.motion.init_speed_sigma_mps)
             self.nodes = fr.CentralizedSwarm(config, initial, initial_cov, id_space=sw.n,
                                              default_dt_s=scenario.world.dt_s)
+            self.smoother = config.smoother
             self.with_covariance = False
         else:
             config = node_config(scenario)

@@ -39,8 +39,8 @@ ATTACKS = ("spoofing", "covariance-lie", "range-enlarge", "range-reduce", "collu
 #: UAVs that are victims, and no UAV is malicious.
 OWN_FIX_ATTACKS = ("gnss-drift", "gnss-jump", "gnss-regional", "gnss-denied")
 #: Refinement presets: the published method, this toolkit's default (both per-UAV nodes) and the
-#: centralized reference (fg_refine.centralized: one ISAM2 filter over the swarm, or the smoother
-#: of its whole graph).
+#: centralized reference (fg_refine.centralized: one fixed-lag smoother over the swarm, or the
+#: smoother of its whole graph).
 PRESETS = ("paper", "default", "centralized", "centralized-smoother")
 #: The presets that run the centre instead of a node per UAV.
 CENTRALIZED_PRESETS = ("centralized", "centralized-smoother")
