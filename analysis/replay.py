@@ -60,9 +60,8 @@ def murp_scenario(epochs: int, preset: str, fix_sigma_m: float = 1.0, spoofer: b
     if preset == "default":
         base, ratio = fr.NodeConfig(), speed_limit_mps / PUBLISHED_SPEED_LIMIT_MPS
         refine["neighbour_speed_mps"] = base.neighbour_speed_mps * ratio
-        for f in dataclasses.fields(base.motion):  # the motion model's speeds and acceleration
-            if f.name != "default_dt_s":
-                refine[f.name] = getattr(base.motion, f.name) * ratio
+        for name in ("speed_sigma_mps", "accel_sigma_mps2"):  # the motion model's speeds
+            refine[name] = getattr(base.motion, name) * ratio
     return sim.Scenario.paper().with_(
         world={"n_uavs": n_vehicles, "epochs": epochs, "dt_s": 1.0},
         fixes={"scale_min_m": fix_sigma_m, "scale_max_m": fix_sigma_m, "vertical_factor": 1.0,

@@ -18,7 +18,8 @@ from . import _validation as v
 from .errors import FgRefineError
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
-           "FLAG_RULES", "WEIGHT_RULES", "FUSIONS", "MOTION_MODELS", "RefineConfig", "TrustConfig",
+           "FLAG_RULES", "WEIGHT_RULES", "FUSIONS", "FIX_CORRELATIONS", "MOTION_MODELS",
+           "RefineConfig", "TrustConfig",
            "NodeConfig", "IntegrityConfig", "Static", "RandomWalk", "ConstantVelocity",
            "MotionModel", "CentralizedConfig", "KINEMATIC_SIGMA_M"]
 
@@ -47,6 +48,12 @@ NEIGHBOUR_UNCERTAINTY = ("exact", "inflate")
 #: the w that minimises the determinant of the covariance (fg_refine.ci), consistent whatever
 #: their correlation.
 FUSIONS = ("independent", "covariance_intersection")
+
+#: How a fix's error evolves in the constant-velocity filter (ConstantVelocity.fix_correlation):
+#: ``estimated`` carries it as a first-order Gauss-Markov state whose lag-one correlation the
+#: node estimates online from its own fixes (fg_refine.fixerror); ``white`` takes every fix's
+#: error as independent of the last (the published model).
+FIX_CORRELATIONS = ("estimated", "white")
 
 #: How Algorithm 3 normalises a range residual (TrustConfig.residual_scale). ``range``
 #: (published): eps = |r| / sigma_d. ``full``: eps = |r| / sqrt(sigma_d^2 + u^T (Sigma_j +
@@ -364,12 +371,21 @@ class ConstantVelocity(_Moving):
     ``accel_sigma_mps2`` (m/s^2 per axis, > 0); the velocity starts at 0 with
     ``speed_sigma_mps`` (m/s per axis, > 0). A fix is a Kalman update of (p, v), a missing fix
     leaves the prediction as the prior, and the refined position updates v through its
-    correlation with p. dt as for RandomWalk."""
+    correlation with p. dt as for RandomWalk. ``fix_correlation`` (FIX_CORRELATIONS): how
+    the fix's error evolves, ``estimated`` (the default: a Gauss-Markov error state whose
+    correlation the node estimates from its own fixes, fg_refine.fixerror) or ``white`` (each
+    fix's error independent of the last, the published model)."""
 
     kind: ClassVar[str] = "constant_velocity"
     speed_sigma_mps: float = 2.0
     accel_sigma_mps2: float = 0.49
     default_dt_s: float = 1.0
+    fix_correlation: str = "estimated"
+
+    def __post_init__(self) -> None:
+        for name in ("speed_sigma_mps", "accel_sigma_mps2", "default_dt_s"):
+            v.real(f"ConstantVelocity.{name}", getattr(self, name), low=0.0, low_open=True)
+        v.choice("ConstantVelocity.fix_correlation", self.fix_correlation, FIX_CORRELATIONS)
 
 
 

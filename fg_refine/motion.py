@@ -33,18 +33,34 @@ abruptly than the UAV can accelerate is seen by the motion model anyway), and th
 p + b (H = [I 0 I]). The fix then carries how the UAV moved (its increments), the ranges say
 where it is, and b is their difference.
 
+With ``fix_correlation = "estimated"`` (the default) b is always open: it is the fix's whole
+error, a first-order Gauss-Markov process of the reported covariance Sigma and lag-one
+correlation rho (estimated online, fg_refine.fixerror):
+
+    predict    b <- rho b,  P <- F P F^T + Q with the b rows and columns of F P F^T times rho
+               and Q_bb = (1 - rho^2) Sigma (rho = 1 while the fix is suspect: a spoofer's
+               offset does not fade);
+    fix        z = p + b exactly (H = [I 0 I], R = 0: the error is the state b);
+    new error  when the receiver starts a new accuracy regime (its first fix, a re-acquisition),
+               b restarts at 0 with P_bb = Sigma, uncorrelated with (p, v).
+
+With rho = 0 this is the white filter exactly (b is redrawn every epoch and z = p + b is a fix of
+covariance Sigma); with rho near 1 consecutive fixes share their error and count as one.
+
 Every function works on one state ((6,), (6, 6)) or on a batch ((B, 6), (B, 6, 6)), and on the
 9-dimensional state alike.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .config import ConstantVelocity, RandomWalk, Static
 
 __all__ = ["initial_motion", "predict", "update", "condition_on_position", "carry",
-           "fuse_with_prediction", "start"]
+           "fuse_with_prediction", "start", "FixError", "restart_fix_error"]
 
 _P = slice(0, 3)
 _V = slice(3, 6)
@@ -67,10 +83,30 @@ def initial_motion(position, covariance, speed_sigma_mps: float):
     return x, p6
 
 
-def predict(x, p6, dt_s: float, accel_sigma_mps2: float, bias_accel=None):
+@dataclass(frozen=True)
+class FixError:
+    """The fix-error process of B rows for one epoch (the module docstring): ``rho`` (B,) its
+    lag-one correlation, ``sigma`` (B, 3, 3) m^2 its stationary covariance, ``restart`` (B,)
+    rows whose receiver starts a new error now."""
+
+    rho: np.ndarray
+    sigma: np.ndarray
+    restart: np.ndarray
+
+
+def restart_fix_error(x, p6, rows, sigma) -> None:
+    """b = 0 with P_bb = ``sigma`` (rows', (m, 3, 3)), uncorrelated with (p, v), in place."""
+    x[rows, _B] = 0.0
+    p6[rows, _B, :] = 0.0
+    p6[rows, :, _B] = 0.0
+    p6[rows, _B, _B] = sigma
+
+
+def predict(x, p6, dt_s: float, accel_sigma_mps2: float, bias_accel=None, fix_error=None):
     """(F x, F P F^T + Q) for an epoch of ``dt_s`` seconds (see the module docstring).
     ``bias_accel`` (B,) m/s^2: the walk a_b of each row's fix-error block, (a_b dt^2)^2 I per
-    epoch (9-dimensional states; 0 for a closed block)."""
+    epoch (9-dimensional states; 0 for a closed block). ``fix_error``: a :class:`FixError`
+    whose rho and sigma carry the b block as a Gauss-Markov process (None: b held)."""
     x = np.asarray(x, dtype=float)
     p6 = np.asarray(p6, dtype=float)
     dim = x.shape[-1]
@@ -83,6 +119,12 @@ def predict(x, p6, dt_s: float, accel_sigma_mps2: float, bias_accel=None):
     q[_V, _V] = a2 * dt_s**2 * np.eye(3)
     x_new = np.einsum("ij,...j->...i", f, x)
     p_new = f @ p6 @ f.T + q
+    if fix_error is not None:
+        rho = np.asarray(fix_error.rho, dtype=float)
+        x_new[..., _B] *= rho[..., None]
+        p_new[..., _B, :] *= rho[..., None, None]
+        p_new[..., :, _B] *= rho[..., None, None]
+        p_new[..., _B, _B] += (1.0 - rho**2)[..., None, None] * fix_error.sigma
     if bias_accel is not None:
         step = np.asarray(bias_accel, dtype=float) * dt_s**2
         p_new[..., _B, _B] += step[..., None, None] ** 2 * np.eye(3)
@@ -154,7 +196,8 @@ def _walk(position, covariance, dt, speed_mps, velocity, velocity_cov):
 
 
 def carry(model, position, covariance, state6, has_state, fix_available, fix_position,
-          fix_covariance, dt_s, velocity=None, velocity_cov=None, bias_accel=None):
+          fix_covariance, dt_s, velocity=None, velocity_cov=None, bias_accel=None,
+          fix_error=None):
     """This epoch's prior for B rows under ``model`` (the module docstring).
 
     position (B, 3), covariance (B, 3, 3): the previous refined states (rows without one,
@@ -162,9 +205,10 @@ def carry(model, position, covariance, state6, has_state, fix_available, fix_pos
     fix_available (B,), fix_position (B, 3) and fix_covariance (B, 3, 3) (after Algorithm 2's
     inflation); dt_s the time since the last step (None: the model's default_dt_s); velocity
     (B, 3) and velocity_cov (B, 3, 3): a measured velocity, or None (Static ignores it);
-    bias_accel (B,): see :func:`predict` (ConstantVelocity with a fix-error block only).
-    Returns (prior position, prior covariance, the new state6 or None); rows with neither a fix
-    nor a state are NaN.
+    bias_accel (B,): see :func:`predict` (ConstantVelocity with a fix-error block only);
+    fix_error: a :class:`FixError` (``fix_correlation = "estimated"``): b is the fix's error
+    and the fix measures p + b exactly. Returns (prior position, prior covariance, the new
+    state6 or None); rows with neither a fix nor a state are NaN.
     """
     loss = ~fix_available
     if isinstance(model, Static):
@@ -186,19 +230,26 @@ def carry(model, position, covariance, state6, has_state, fix_available, fix_pos
         return pos, cov, None
     if not isinstance(model, ConstantVelocity):
         raise TypeError(f"unknown motion model {model!r}")
-    x, p6 = predict(*state6, dt, model.accel_sigma_mps2, bias_accel)
+    x, p6 = predict(*state6, dt, model.accel_sigma_mps2, bias_accel, fix_error)
     if velocity is not None:
         x, p6 = update(x, p6, velocity, velocity_cov, "velocity")
     x, p6 = x.copy(), p6.copy()
+    r = fix_covariance
+    if fix_error is not None:
+        restart = np.flatnonzero(fix_error.restart & has_state)
+        restart_fix_error(x, p6, restart, fix_error.sigma[restart])
+        r = np.zeros_like(fix_covariance)
     if fused.size:
-        x[fused], p6[fused] = update(x[fused], p6[fused], fix_position[fused],
-                                     fix_covariance[fused], "fix")
+        x[fused], p6[fused] = update(x[fused], p6[fused], fix_position[fused], r[fused], "fix")
     fresh = np.flatnonzero(fix_available & ~has_state)
     if fresh.size:
         x_new, p_new = initial_motion(fix_position[fresh], fix_covariance[fresh],
                                       model.speed_sigma_mps)
         x[fresh], p6[fresh] = 0.0, 0.0
         x[fresh, :6], p6[fresh, :6, :6] = x_new, p_new
+        if fix_error is not None:  # p = z - b: the fix's error is the position's
+            p6[fresh, _B, _B] = fix_covariance[fresh]
+            p6[fresh, _P, _B] = p6[fresh, _B, _P] = -fix_covariance[fresh]
     return x[:, :3].copy(), p6[:, :3, :3].copy(), (x, p6)
 
 

@@ -38,8 +38,9 @@ from numpy.typing import NDArray
 
 from . import _validation as v
 from . import motion
-from .config import NodeConfig
+from .config import ConstantVelocity, NodeConfig
 from .errors import FgRefineError
+from .fixerror import FixCorrelation
 from .integrity import FixIntegrity
 from .links import natural_rank, select_columns
 from .multilat import multilaterate_arrays
@@ -181,13 +182,20 @@ class SwarmNodes:
         self.id_space = int(id_space)
         self.tracker = tracker if tracker is not None else TrustTracker(config.trust)
         self._last_now: float | None = None
-        # (p, v) per row and its 6 x 6 covariance, for ConstantVelocity
-        ic = config.integrity
-        self.motion6 = motion.start(config.motion, self.position, self.covariance, ic.enabled)
-        # rows whose fix is treated as suspect (its error block open), and the trace of each
-        # row's last fix covariance (m^2; NaN before the first)
+        ic, model = config.integrity, config.motion
+        #: the fix's error estimated as a Gauss-Markov state (fg_refine.fixerror), or None
+        self.fix_correlation = None
+        if isinstance(model, ConstantVelocity) and model.fix_correlation == "estimated":
+            self.fix_correlation = FixCorrelation(b, model.accel_sigma_mps2)
+        # (p, v) per row and its 6 x 6 covariance, for ConstantVelocity; (p, v, b) and 9 x 9
+        # with a fix-error block (the integrity test's, or the estimated fix error)
+        self._nine = ic.enabled or self.fix_correlation is not None
+        self.motion6 = motion.start(model, self.position, self.covariance, self._nine)
+        # rows whose fix is treated as suspect (its error block open), the trace of each
+        # row's last fix covariance (m^2; NaN before the first) and that covariance itself
         self.fix_suspect = np.zeros(b, dtype=bool)
         self._fix_trace = np.full(b, np.nan)
+        self._fix_sigma = np.zeros((b, 3, 3))
         self._flagged = np.full((b, 1), -1, dtype=np.int64)  # ids trust flagged last epoch
         self.integrity = None if not ic.enabled else FixIntegrity(
             b, ic.window_epochs, config.max_neighbours, ic.false_alarm,
@@ -206,6 +214,35 @@ class SwarmNodes:
             self._last_now = now
         return dt
 
+    def _inflated(self, fix_available, fix_covariance, fix_low_confidence):
+        """Algorithm 2's first step: the mode codes (B,) and the fix covariances after the
+        low-confidence inflation by gamma_boot."""
+        cfg = self.config
+        trace = np.trace(fix_covariance, axis1=1, axis2=2)
+        low = fix_available & (np.asarray(fix_low_confidence, dtype=bool)
+                               | (trace > cfg.sigma_max_m2))
+        mode = np.where(~fix_available, MODE_CODES["loss"],
+                        np.where(low, MODE_CODES["low_confidence"], MODE_CODES["fix"]))
+        return mode, fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None]
+
+    def _new_regime(self, fix_available, fix_covariance) -> np.ndarray:
+        """Rows whose fix starts a new accuracy regime: the first fix, or a reported variance
+        (trace) more than REGIME_CHANGE away from the last fix's (the receiver changed its
+        mode, and its error with it)."""
+        trace = np.trace(np.asarray(fix_covariance, dtype=float), axis1=1, axis2=2)
+        prev = self._fix_trace
+        return fix_available & ~((trace <= REGIME_CHANGE * prev) & (prev <= REGIME_CHANGE * trace))
+
+    def _fix_error(self, fix_available, fix_cov, dt_s, new_regime):
+        """This epoch's fix-error process (motion.FixError) with the estimated correlation (1,
+        no fading, where the fix is suspect), or None without an estimated fix error."""
+        if self.fix_correlation is None:
+            return None
+        dt = self.config.motion.default_dt_s if dt_s is None else dt_s
+        rho = np.where(self.fix_suspect, 1.0, self.fix_correlation.rho(dt))
+        sigma = np.where(fix_available[:, None, None], fix_cov, self._fix_sigma)
+        return motion.FixError(rho, sigma, new_regime)
+
     def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
                   dt_s: float | None = None, velocity=None, velocity_cov=None,
                   bias_accel=None):
@@ -216,15 +253,12 @@ class SwarmNodes:
         with neither fix nor state are NaN (see :meth:`step`)."""
         cfg = self.config
         fix_available = np.asarray(fix_available, dtype=bool)
-        trace = np.trace(fix_covariance, axis1=1, axis2=2)
-        low = fix_available & (np.asarray(fix_low_confidence, dtype=bool)
-                               | (trace > cfg.sigma_max_m2))
-        mode = np.where(~fix_available, MODE_CODES["loss"],
-                        np.where(low, MODE_CODES["low_confidence"], MODE_CODES["fix"]))
-        fix_cov = fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None]
+        mode, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
+        fix_error = self._fix_error(fix_available, fix_cov, dt_s,
+                                    self._new_regime(fix_available, fix_covariance))
         pos, cov, state6 = motion.carry(cfg.motion, self.position, self.covariance, self.motion6,
                                         self.has_state, fix_available, fix_position, fix_cov,
-                                        dt_s, velocity, velocity_cov, bias_accel)
+                                        dt_s, velocity, velocity_cov, bias_accel, fix_error)
         return pos, cov, mode, state6
 
     def _multilaterate(self, rows, cand: Candidates, now, prior_pos, prior_cov, mode, state6):
@@ -244,8 +278,7 @@ class SwarmNodes:
             cov = MULTILATERATION_INFLATION * found[1]
             prior_pos[r], prior_cov[r], mode[r] = found[0], cov, MODE_CODES["multilateration"]
             self.position[r], self.covariance[r] = found[0], cov
-            started = motion.start(cfg.motion, found[0][None], cov[None],
-                                   self.integrity is not None)
+            started = motion.start(cfg.motion, found[0][None], cov[None], self._nine)
             if started is not None:
                 state6[0][r], state6[1][r] = started[0][0], started[1][0]
 
@@ -277,15 +310,19 @@ class SwarmNodes:
                                                cfg.integrity.neighbour_speed_mps)
         return sel
 
-    def _jumped(self, fix_available, fix_position, fix_covariance, dt):
-        """The fix against the filter's prediction (rows with a closed error block and a fix of
-        the same accuracy regime as their last, REGIME_CHANGE): nu = z - x_p, S = P_pp +
-        Sigma_z of the predicted state, jumped where nu^T S^-1 nu > chi2_3(1 - alpha). Returns
-        (jumped (B,), nu (B, 3), S (B, 3, 3))."""
+    def _jumped(self, fix_available, fix_position, fix_covariance, dt, new_regime):
+        """The fix against the filter's prediction, before it is fused (rows whose fix is not
+        suspect and of the same accuracy regime as their last, REGIME_CHANGE: a receiver that
+        has started a new error is not tested against a prediction built on the old one):
+        nu = z - x_p, S = P_pp + Sigma_z of the predicted state, jumped where nu^T S^-1 nu >
+        chi2_3(1 - alpha). With an estimated fix error this is the test under a fresh error
+        (b ~ N(0, Sigma_z), its estimate and correlation not used): the error's correlation
+        with the state only makes the innovation smaller, and a jump needs no model of how the
+        honest error evolves. Returns (jumped (B,), nu (B, 3), S (B, 3, 3))."""
         model = self.config.motion
         b = fix_available.shape[0]
         jumped, nu, s = np.zeros(b, dtype=bool), np.zeros((b, 3)), np.zeros((b, 3, 3))
-        rows = np.flatnonzero(fix_available & self.has_state & ~self.fix_suspect)
+        rows = np.flatnonzero(fix_available & self.has_state & ~self.fix_suspect & ~new_regime)
         if rows.size:
             x, p = motion.predict(self.motion6[0][rows], self.motion6[1][rows],
                                   model.default_dt_s if dt is None else dt,
@@ -294,17 +331,10 @@ class SwarmNodes:
             s[rows] = p[:, :3, :3] + np.asarray(fix_covariance, dtype=float)[rows]
             nis = np.einsum("bi,bij,bj->b", nu[rows], inverse3(s[rows], 0.0), nu[rows])
             jumped[rows] = nis > self.integrity.bias_limit
-        # a receiver that reports another accuracy than at its last fix (its cold start ended,
-        # it re-acquired) has started a new error: its fix is not tested against a prediction
-        # built on the old one
-        trace = np.trace(np.asarray(fix_covariance, dtype=float), axis1=1, axis2=2)
-        prev = self._fix_trace
-        jumped &= (trace <= REGIME_CHANGE * prev) & (prev <= REGIME_CHANGE * trace)
-        self._fix_trace = np.where(fix_available, trace, prev)
         return jumped, nu, s
 
     def _own_fix_test(self, fix_available, fix_position, fix_covariance, sel: _Selection,
-                      dt=None):
+                      dt, new_regime):
         """The integrity tests of every row's fix and the state of its error block in the
         constant-velocity filter. Tests: the window's ranges (fg_refine.integrity) and, with
         that filter, :meth:`_jumped` (the fix against the prediction: it needs no witness).
@@ -329,7 +359,8 @@ class SwarmNodes:
             np.asarray(fix_covariance, dtype=float), witness, sel.ids, sel.position, sel.range,
             sel.sigma, covariance)
         if self.motion6 is not None:
-            jumped, nu, s_cov = self._jumped(fix_available, fix_position, fix_covariance, dt)
+            jumped, nu, s_cov = self._jumped(fix_available, fix_position, fix_covariance, dt,
+                                             new_regime)
             by_jump = jumped & ~failed
             bias = np.where(by_jump[:, None], nu, bias)
             bias_cov = np.where(by_jump[:, None, None], s_cov, bias_cov)
@@ -349,9 +380,22 @@ class SwarmNodes:
         b_nis = np.einsum("bi,bij,bj->b", x[:, 6:], inverse3(p[:, 6:, 6:], 1e-12), x[:, 6:])
         closing = np.flatnonzero(was_open & (b_nis < self.integrity.bias_limit))
         self.fix_suspect = (self.fix_suspect | failed) & self.has_state
-        x[closing, 6:], p[closing, 6:, :], p[closing, :, 6:] = 0.0, 0.0, 0.0
+        if self.fix_correlation is None:  # else b stays the fix's (estimated) error
+            x[closing, 6:], p[closing, 6:, :], p[closing, :, 6:] = 0.0, 0.0, 0.0
         self.fix_suspect[closing] = False
         return np.where(self.fix_suspect, self.config.motion.accel_sigma_mps2, 0.0)
+
+    def _remember_fix(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
+                      dt, new_regime) -> None:
+        """After the prior: each row's last fix variance and covariance, and the fix-error
+        correlation's new sample (fg_refine.fixerror)."""
+        _, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
+        trace = np.trace(np.asarray(fix_covariance, dtype=float), axis1=1, axis2=2)
+        self._fix_trace = np.where(fix_available, trace, self._fix_trace)
+        self._fix_sigma = np.where(fix_available[:, None, None], fix_cov, self._fix_sigma)
+        if self.fix_correlation is not None:
+            self.fix_correlation.observe(fix_available, fix_position, fix_cov, new_regime,
+                                         self.config.motion.default_dt_s if dt is None else dt)
 
     def _forget_rows(self, rows: np.ndarray) -> None:
         """Trust's memory of every neighbour of ``rows`` (flags raised against a lying fix
@@ -400,15 +444,19 @@ class SwarmNodes:
         fix_available = np.asarray(fix_available, dtype=bool)
         dt = self._dt(now)
         sel = self._select(cand, now)
+        new_regime = self._new_regime(fix_available, fix_covariance)
         bias_accel = None
         if self.integrity is not None:
-            bias_accel = self._own_fix_test(fix_available, fix_position, fix_covariance, sel, dt)
+            bias_accel = self._own_fix_test(fix_available, fix_position, fix_covariance, sel, dt,
+                                            new_regime)
             if self.motion6 is None:  # no filter to carry the fix's error: drop a suspect fix
                 fix_available = fix_available & ~self.fix_suspect
                 bias_accel = None
         prior_pos, prior_cov, mode, state6 = self.bootstrap(
             fix_available, fix_position, fix_covariance, fix_low_confidence, dt, velocity,
             velocity_cov, bias_accel)
+        self._remember_fix(fix_available, fix_position, fix_covariance, fix_low_confidence, dt,
+                           new_regime)
         stateless = np.flatnonzero(~fix_available & ~self.has_state)
         if stateless.size:
             self._multilaterate(stateless, cand, now, prior_pos, prior_cov, mode, state6)
