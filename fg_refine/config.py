@@ -18,8 +18,8 @@ from . import _validation as v
 from .errors import FgRefineError
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
-           "FLAG_RULES", "WEIGHT_RULES", "FUSIONS", "FIX_CORRELATIONS", "MOTION_MODELS",
-           "RefineConfig", "TrustConfig",
+           "FLAG_RULES", "WEIGHT_RULES", "FUSIONS", "FIX_CORRELATIONS", "BROADCASTS",
+           "MOTION_MODELS", "RefineConfig", "TrustConfig",
            "NodeConfig", "IntegrityConfig", "Static", "RandomWalk", "ConstantVelocity",
            "MotionModel", "CentralizedConfig", "KINEMATIC_SIGMA_M"]
 
@@ -46,8 +46,16 @@ NEIGHBOUR_UNCERTAINTY = ("exact", "inflate")
 #: How the prior and the range information combine (RefineConfig.fusion): ``independent``
 #: (published) adds them; ``covariance_intersection`` takes w Lambda_p + (1 - w) Lambda_r with
 #: the w that minimises the determinant of the covariance (fg_refine.ci), consistent whatever
-#: their correlation.
-FUSIONS = ("independent", "covariance_intersection")
+#: their correlation; ``split_intersection`` (split covariance intersection) separates from each
+#: side the part of its covariance that comes from information the other cannot have seen
+#: (this and the last epoch's fixes and range noise; fg_refine.ci), adds those parts as
+#: independent and intersects only the rest.
+FUSIONS = ("independent", "covariance_intersection", "split_intersection")
+
+#: What a node broadcasts (NodeConfig.broadcast): ``refined`` (published), the refined state of
+#: the epoch; ``predicted``, that state carried by the motion model to the next epoch, when its
+#: neighbours will use it (ConstantVelocity only).
+BROADCASTS = ("refined", "predicted")
 
 #: How a fix's error evolves in the constant-velocity filter (ConstantVelocity.fix_correlation):
 #: ``estimated`` carries it as a first-order Gauss-Markov state whose lag-one correlation the
@@ -132,8 +140,9 @@ class RefineConfig(_Validated):
         sigma'^2 = sigma_d^2 + u^T Sigma_j u.
     unreported_variance_m2 : for ``inflate``, the variance given to a neighbour that reports no
         covariance (0: it stays exact, which favours exactly the neighbours that say least).
-    fusion : ``independent`` or ``covariance_intersection`` (see FUSIONS); the latter needs the
-        ``marginal`` rule without damping.
+    fusion : ``independent``, ``covariance_intersection`` or ``split_intersection`` (see
+        FUSIONS); the two intersections need the ``marginal`` rule without damping, the split
+        one also ``inflate`` (it splits the neighbours' reported covariances).
     """
 
     max_iterations: int = 20
@@ -166,11 +175,15 @@ class RefineConfig(_Validated):
         v.boolean("RefineConfig.keep_best", self.keep_best)
         v.boolean("RefineConfig.line_search", self.line_search)
         v.choice("RefineConfig.fusion", self.fusion, FUSIONS)
-        if self.fusion == "covariance_intersection" and (
+        if self.fusion != "independent" and (
                 self.covariance_rule != "marginal" or self.damping != 0.0):
-            raise FgRefineError("RefineConfig.fusion='covariance_intersection' needs "
+            raise FgRefineError(f"RefineConfig.fusion={self.fusion!r} needs "
                                 "covariance_rule='marginal' and damping=0, got "
                                 f"{self.covariance_rule!r}, {self.damping!r}")
+        if self.fusion == "split_intersection" and self.neighbour_uncertainty != "inflate":
+            raise FgRefineError("RefineConfig.fusion='split_intersection' needs "
+                                "neighbour_uncertainty='inflate' (it splits the neighbours' "
+                                f"covariances), got {self.neighbour_uncertainty!r}")
         inert = {}
         if self.kernel == "none":
             inert["kernel_param"] = "kernel='none' has no threshold"
@@ -427,13 +440,18 @@ class NodeConfig(_Validated):
         published rule). It stands for more than the neighbour's motion since it wrote the
         message: for the correlation of its filtered error with the reports heard before, and
         as a floor under what it claims. The default's 10 m/s was set by measurement
-        (docs/methods.md). Only read where reported covariances are (``inflate`` or ``full``).
+        (docs/methods.md); with split intersection, which handles that correlation itself, the
+        platform's RMS speed, 1.73 m/s, is what it stands for (docs/variants). Only read where
+        reported covariances are (``inflate`` or ``full``).
+    broadcast : what the node's broadcast carries (BROADCASTS, :meth:`SwarmNodes.broadcast`):
+        ``refined`` (published, the default) or ``predicted`` (ConstantVelocity only).
     integrity : the own-fix integrity test (:class:`IntegrityConfig`; the default's is on, the
         published node's off). With ConstantVelocity a suspect fix is carried with an error
         state; with the other motion models it is dropped while suspect.
     """
 
-    refine: RefineConfig = field(default_factory=lambda: RefineConfig(unreported_variance_m2=100.0))
+    refine: RefineConfig = field(default_factory=lambda: RefineConfig(
+        unreported_variance_m2=100.0))
     trust: TrustConfig = field(default_factory=TrustConfig)
     motion: MotionModel = field(default_factory=ConstantVelocity)
     gamma_boot: float = 1.0
@@ -445,6 +463,7 @@ class NodeConfig(_Validated):
     select_unflagged: bool = True
     neighbour_speed_mps: float = 10.0
     integrity: IntegrityConfig = field(default_factory=IntegrityConfig)
+    broadcast: str = "refined"
 
     def __post_init__(self) -> None:
         v.instance("NodeConfig.refine", self.refine, RefineConfig)
@@ -463,6 +482,10 @@ class NodeConfig(_Validated):
                  ("prior", "fix_or_previous"))
         v.boolean("NodeConfig.select_unflagged", self.select_unflagged)
         v.real("NodeConfig.neighbour_speed_mps", self.neighbour_speed_mps, low=0.0)
+        v.choice("NodeConfig.broadcast", self.broadcast, BROADCASTS)
+        if self.broadcast == "predicted" and not isinstance(self.motion, ConstantVelocity):
+            raise FgRefineError("NodeConfig.broadcast='predicted' needs the ConstantVelocity "
+                                f"motion model (the others predict nothing), got {self.motion!r}")
         if isinstance(self.motion, ConstantVelocity) and self.no_neighbour_rule != "prior":
             raise FgRefineError("NodeConfig.no_neighbour_rule='fix_or_previous' does not go with "
                                 "ConstantVelocity (its filtered state would disagree with what "
@@ -495,7 +518,8 @@ class NodeConfig(_Validated):
                    motion=Static(gamma_loss=200.0), gamma_boot=50.0, sigma_max_m2=math.inf,
                    max_age_s=1.5, max_neighbours=6, min_quality=0.0,
                    no_neighbour_rule="fix_or_previous", select_unflagged=False,
-                   neighbour_speed_mps=0.0, integrity=IntegrityConfig.disabled())
+                   neighbour_speed_mps=0.0, integrity=IntegrityConfig.disabled(),
+                   broadcast="refined")
 
 
 #: sigma (m) of the exact kinematic relation p^k = p^{k-1} + dt v^k: a numerical stand-in for an

@@ -60,7 +60,8 @@ import numpy as np
 from .config import ConstantVelocity, RandomWalk, Static
 
 __all__ = ["initial_motion", "predict", "update", "condition_on_position", "carry",
-           "fuse_with_prediction", "start", "FixError", "restart_fix_error"]
+           "fuse_with_prediction", "start", "FixError", "restart_fix_error", "split_prior",
+           "split_posterior"]
 
 _P = slice(0, 3)
 _V = slice(3, 6)
@@ -131,26 +132,45 @@ def predict(x, p6, dt_s: float, accel_sigma_mps2: float, bias_accel=None, fix_er
     return x_new, _sym(p_new)
 
 
+def _observation(dim: int, block: str) -> np.ndarray:
+    """H (3, dim) of a measurement of the ``position``, ``velocity`` or ``fix`` block (a fix
+    measures p + b on a 9-dimensional state, p on a 6-dimensional one)."""
+    h = np.zeros((3, dim))
+    h[:, _V if block == "velocity" else _P] = np.eye(3)
+    if block == "fix" and dim == 9:
+        h[:, _B] = np.eye(3)
+    return h
+
+
+def _gain(p6, r, block: str):
+    """(K, H, P H^T) of a Kalman update: K = P H^T (H P H^T + R)^-1."""
+    h = _observation(p6.shape[-1], block)
+    cross = p6 @ h.T                                           # P H^T, (..., n, 3)
+    s = h @ cross + np.asarray(r, dtype=float)
+    # K = cross S^-1; S symmetric, so K^T = S^-1 cross^T
+    gain = np.swapaxes(np.linalg.solve(s, np.swapaxes(cross, -1, -2)), -1, -2)
+    return gain, h, cross
+
+
 def update(x, p6, z, r, block: str = "position"):
     """Kalman update by a measurement z (3,) of the ``position`` or ``velocity`` block with
     covariance r (3, 3): K = P H^T (H P H^T + R)^-1, x + K (z - H x), P - K H P. ``fix``: a
     fix, which measures p + b on a 9-dimensional state (p on a 6-dimensional one)."""
     x = np.asarray(x, dtype=float)
     p6 = np.asarray(p6, dtype=float)
-    if block == "fix" and x.shape[-1] == 9:
-        cross = p6[..., :, _P] + p6[..., :, _B]                # P H^T, H = [I 0 I]
-        s = cross[..., _P, :] + cross[..., _B, :] + np.asarray(r, dtype=float)
-        predicted = x[..., _P] + x[..., _B]
-    else:
-        idx = {"position": _P, "fix": _P, "velocity": _V}[block]
-        s = p6[..., idx, idx] + np.asarray(r, dtype=float)
-        cross = p6[..., :, idx]                                # P H^T, (..., n, 3)
-        predicted = x[..., idx]
-    # K = cross S^-1; S symmetric, so K^T = S^-1 cross^T
-    gain = np.swapaxes(np.linalg.solve(s, np.swapaxes(cross, -1, -2)), -1, -2)
-    innov = np.asarray(z, dtype=float) - predicted
+    gain, h, cross = _gain(p6, r, block)
+    innov = np.asarray(z, dtype=float) - np.einsum("ij,...j->...i", h, x)
     x_new = x + np.einsum("...ij,...j->...i", gain, innov)
     return x_new, _sym(p6 - gain @ np.swapaxes(cross, -1, -2))
+
+
+def _joseph(parts, p6, r, block: str):
+    """The covariance parts (each (..., n, n)) that an update would make of P's parts:
+    (I - K H) C (I - K H)^T each; the measurement's own noise K R K^T is new, fresh
+    information and belongs to none of them."""
+    gain, h, _ = _gain(p6, r, block)
+    m = np.eye(p6.shape[-1]) - gain @ h
+    return tuple(_sym(m @ c @ np.swapaxes(m, -1, -2)) for c in parts)
 
 
 def condition_on_position(x, p6, position, covariance):
@@ -169,6 +189,41 @@ def condition_on_position(x, p6, position, covariance):
     # the position block is the posterior itself (exactly, not up to rounding)
     p_new[..., _P, _P] = _sym(np.asarray(covariance, dtype=float))
     return x_new, p_new
+
+
+def split_posterior(x, p_used, fresh, position, covariance, noise_info):
+    """The state after split intersection (fg_refine.ci) refined its position: conditioned as in
+    :func:`condition_on_position` on the prior the graph used, P' = P + D (1/omega - 1) (the
+    prior's shared part D intersected), and the fresh part of the new covariance, the part that
+    no neighbour holds: the old fresh part through the update, M A M^T with
+    M = I - G (I - Sigma^ P'_pp^-1) E (G = P'_xp P'_pp^-1, E picking p), plus what the ranges' own
+    noise gave, G Sigma^ J_n Sigma^ G^T (``noise_info`` J_n, fg_refine.ci.noise_information).
+    Returns (x, P, fresh)."""
+    x_new, p_new = condition_on_position(x, p_used, position, covariance)
+    p_used = np.asarray(p_used, dtype=float)
+    covariance = np.asarray(covariance, dtype=float)
+    gain = np.swapaxes(np.linalg.solve(p_used[..., _P, _P],
+                                       np.swapaxes(p_used[..., :, _P], -1, -2)), -1, -2)
+    kept = np.swapaxes(np.linalg.solve(p_used[..., _P, _P], covariance), -1, -2)  # Sigma^ P'^-1
+    m = np.broadcast_to(np.eye(p_used.shape[-1]), p_used.shape).copy()
+    m[..., :, _P] -= gain @ (np.eye(3) - kept)
+    spread = gain @ covariance
+    fresh_new = (m @ fresh @ np.swapaxes(m, -1, -2)
+                 + spread @ noise_info @ np.swapaxes(spread, -1, -2))
+    return x_new, p_new, within(p_new, fresh_new)
+
+
+def _psd(a: np.ndarray) -> np.ndarray:
+    """The positive semidefinite part of symmetric matrices (negative eigenvalues set to 0)."""
+    vals, vecs = np.linalg.eigh(_sym(a))
+    return np.einsum("...ik,...k,...jk->...ij", vecs, np.maximum(vals, 0.0), vecs)
+
+
+def within(p6, part):
+    """``part`` held to 0 <= part <= P in the semidefinite order (rounding in the updates of a
+    nearly singular state can leave it a little outside): its positive part, then P minus the
+    positive part of what is left."""
+    return _sym(p6 - _psd(p6 - _psd(part)))
 
 
 def fuse_with_prediction(pred_position, pred_covariance, fix_position, fix_covariance):
@@ -197,7 +252,7 @@ def _walk(position, covariance, dt, speed_mps, velocity, velocity_cov):
 
 def carry(model, position, covariance, state6, has_state, fix_available, fix_position,
           fix_covariance, dt_s, velocity=None, velocity_cov=None, bias_accel=None,
-          fix_error=None):
+          fix_error=None, fresh=None):
     """This epoch's prior for B rows under ``model`` (the module docstring).
 
     position (B, 3), covariance (B, 3, 3): the previous refined states (rows without one,
@@ -207,8 +262,12 @@ def carry(model, position, covariance, state6, has_state, fix_available, fix_pos
     (B, 3) and velocity_cov (B, 3, 3): a measured velocity, or None (Static ignores it);
     bias_accel (B,): see :func:`predict` (ConstantVelocity with a fix-error block only);
     fix_error: a :class:`FixError` (``fix_correlation = "estimated"``): b is the fix's error
-    and the fix measures p + b exactly. Returns (prior position, prior covariance, the new
-    state6 or None); rows with neither a fix nor a state are NaN.
+    and the fix measures p + b exactly. fresh (B, n, n): the part of the last posterior's
+    covariance from the information of its own epoch (:func:`split_posterior`), for split
+    intersection; the new state6 is then (x, P, (D, R)) with D the prior's part that may be
+    shared with the neighbours and R the part from the last epoch's information
+    (:func:`split_prior`). Returns (prior position, prior covariance, the new state6 or None);
+    rows with neither a fix nor a state are NaN.
     """
     loss = ~fix_available
     if isinstance(model, Static):
@@ -230,27 +289,64 @@ def carry(model, position, covariance, state6, has_state, fix_available, fix_pos
         return pos, cov, None
     if not isinstance(model, ConstantVelocity):
         raise TypeError(f"unknown motion model {model!r}")
+    return _carry_moving(model, state6, has_state, fix_available, fix_position, fix_covariance,
+                         dt, velocity, velocity_cov, bias_accel, fix_error, fresh)
+
+
+def _carry_moving(model, state6, has_state, fix_available, fix_position, fix_covariance, dt,
+                  velocity, velocity_cov, bias_accel, fix_error, fresh):
+    """:func:`carry` for ConstantVelocity."""
+    parts = None if fresh is None else split_prior(state6, fresh, dt, fix_error)
     x, p6 = predict(*state6, dt, model.accel_sigma_mps2, bias_accel, fix_error)
     if velocity is not None:
+        if parts is not None:
+            parts = _joseph(parts, p6, velocity_cov, "velocity")
         x, p6 = update(x, p6, velocity, velocity_cov, "velocity")
     x, p6 = x.copy(), p6.copy()
+    parts = None if parts is None else tuple(c.copy() for c in parts)
     r = fix_covariance
     if fix_error is not None:
         restart = np.flatnonzero(fix_error.restart & has_state)
         restart_fix_error(x, p6, restart, fix_error.sigma[restart])
         r = np.zeros_like(fix_covariance)
+        for c in parts or ():  # a new error is new information
+            c[restart, _B, :], c[restart, :, _B] = 0.0, 0.0
+    fused = np.flatnonzero(fix_available & has_state)
     if fused.size:
+        if parts is not None:
+            for c, new in zip(parts, _joseph(tuple(c[fused] for c in parts), p6[fused],
+                                             r[fused], "fix"), strict=True):
+                c[fused] = new
         x[fused], p6[fused] = update(x[fused], p6[fused], fix_position[fused], r[fused], "fix")
-    fresh = np.flatnonzero(fix_available & ~has_state)
-    if fresh.size:
-        x_new, p_new = initial_motion(fix_position[fresh], fix_covariance[fresh],
+    new = np.flatnonzero(fix_available & ~has_state)
+    if new.size:
+        x_new, p_new = initial_motion(fix_position[new], fix_covariance[new],
                                       model.speed_sigma_mps)
-        x[fresh], p6[fresh] = 0.0, 0.0
-        x[fresh, :6], p6[fresh, :6, :6] = x_new, p_new
+        x[new], p6[new] = 0.0, 0.0
+        x[new, :6], p6[new, :6, :6] = x_new, p_new
         if fix_error is not None:  # p = z - b: the fix's error is the position's
-            p6[fresh, _B, _B] = fix_covariance[fresh]
-            p6[fresh, _P, _B] = p6[fresh, _B, _P] = -fix_covariance[fresh]
-    return x[:, :3].copy(), p6[:, :3, :3].copy(), (x, p6)
+            p6[new, _B, _B] = fix_covariance[new]
+            p6[new, _P, _B] = p6[new, _B, _P] = -fix_covariance[new]
+        for c in parts or ():
+            c[new] = 0.0
+    state = (x, p6) if parts is None else (x, p6, parts)
+    return x[:, :3].copy(), p6[:, :3, :3].copy(), state
+
+
+def split_prior(state6, fresh, dt_s: float, fix_error=None):
+    """The parts of this epoch's predicted covariance for split intersection (fg_refine.ci):
+    D = F (P - fresh) F^T, what the last posterior held before its own epoch (it has been
+    broadcast, so a neighbour's report may share it), and R = F fresh F^T, what the last epoch
+    added (no neighbour's report heard now can hold it: it was composed at the end of the last
+    epoch from messages of the epoch before). The process noise Q, and in the update the fix,
+    are this epoch's own information: P - D - R. F as in :func:`predict` (the error block
+    fading by rho), Q left out."""
+    x, p6 = state6
+    fading = None if fix_error is None else FixError(fix_error.rho, 0.0 * fix_error.sigma,
+                                                     fix_error.restart)
+    _, dependent = predict(x, p6 - fresh, dt_s, 0.0, None, fading)
+    _, recent = predict(x, fresh, dt_s, 0.0, None, fading)
+    return dependent, recent
 
 
 def start(model, position, covariance, fix_error: bool = False):

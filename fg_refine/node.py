@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from . import _validation as v
 from . import motion
+from .ci import noise_information
 from .config import ConstantVelocity, NodeConfig
 from .errors import FgRefineError
 from .fixerror import FixCorrelation
@@ -76,7 +77,10 @@ class Candidates:
     ids (B, C) int64 neighbour ids in [0, id_space), -1 for padding; position (B, C, 3) m;
     range (B, C) m; sigma (B, C) m; quality (B, C) in [0, 1] (q_ij); stamp (B, C) s, NaN where
     unknown; covariance (B, C, 3, 3) m^2, the reported covariances, NaN where none was reported
-    (None: nobody reported one); tie (B, C): the order among equal qualities (None: by id).
+    (None: nobody reported one); tie (B, C): the order among equal qualities (None: by id);
+    independent (B, C, 3, 3) m^2: the part of each reported covariance from the sender's own
+    newest information (:meth:`SwarmNodes.broadcast`), NaN or None where not given (then all of
+    it may be shared).
     """
 
     ids: NDArray[np.int64]
@@ -87,6 +91,7 @@ class Candidates:
     stamp: NDArray[np.float64]
     covariance: NDArray[np.float64] | None = None
     tie: NDArray[np.int64] | None = None
+    independent: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -131,13 +136,14 @@ class _Selection:
     covariance: np.ndarray | None
     reported: np.ndarray | None
     witness_covariance: np.ndarray | None = None
+    independent: np.ndarray | None = None
 
     def take(self, cols: np.ndarray) -> _Selection:
         """Columns ``cols`` (B, n) of every row."""
         rows = np.arange(cols.shape[0])[:, None]
         return _Selection(*(None if a is None else a[rows, cols] for a in (
             self.valid, self.ids, self.position, self.range, self.sigma, self.quality,
-            self.covariance, self.reported)))
+            self.covariance, self.reported, self.witness_covariance, self.independent)))
 
 
 def _aged(cov, reported, age, speed_mps: float):
@@ -191,6 +197,11 @@ class SwarmNodes:
         # with a fix-error block (the integrity test's, or the estimated fix error)
         self._nine = ic.enabled or self.fix_correlation is not None
         self.motion6 = motion.start(model, self.position, self.covariance, self._nine)
+        #: split intersection (fg_refine.ci) with the filter: the part of the state's
+        #: covariance from its own newest information (the initial state is all its own)
+        self._fresh = None
+        if self.motion6 is not None and config.refine.fusion == "split_intersection":
+            self._fresh = self.motion6[1].copy()
         # rows whose fix is treated as suspect (its error block open), the trace of each
         # row's last fix covariance (m^2; NaN before the first) and that covariance itself
         self.fix_suspect = np.zeros(b, dtype=bool)
@@ -258,7 +269,8 @@ class SwarmNodes:
                                     self._new_regime(fix_available, fix_covariance))
         pos, cov, state6 = motion.carry(cfg.motion, self.position, self.covariance, self.motion6,
                                         self.has_state, fix_available, fix_position, fix_cov,
-                                        dt_s, velocity, velocity_cov, bias_accel, fix_error)
+                                        dt_s, velocity, velocity_cov, bias_accel, fix_error,
+                                        self._fresh)
         return pos, cov, mode, state6
 
     def _multilaterate(self, rows, cand: Candidates, now, prior_pos, prior_cov, mode, state6):
@@ -281,6 +293,8 @@ class SwarmNodes:
             started = motion.start(cfg.motion, found[0][None], cov[None], self._nine)
             if started is not None:
                 state6[0][r], state6[1][r] = started[0][0], started[1][0]
+                for c in state6[2] if len(state6) == 3 else ():  # a new start is its own
+                    c[r] = 0.0
 
     def _select(self, cand: Candidates, now) -> _Selection:
         """Step 2: the candidates in link order (all fresh ones with select_unflagged, else the
@@ -305,6 +319,10 @@ class SwarmNodes:
                 stamp = cand.stamp[rows, take]
                 age = np.where(np.isfinite(stamp), np.maximum(now - stamp, 0.0), 0.0)
             sel.covariance = _aged(cov, sel.reported, age, cfg.neighbour_speed_mps)
+            if cand.independent is not None:  # the growth by age is the sender's new motion
+                ind = cand.independent[rows, take]
+                ind = np.where(sel.reported[..., None, None] & np.isfinite(ind), ind, 0.0)
+                sel.independent = _aged(ind, sel.reported, age, cfg.neighbour_speed_mps)
             if cfg.integrity.enabled:
                 sel.witness_covariance = _aged(cov, sel.reported, age,
                                                cfg.integrity.neighbour_speed_mps)
@@ -375,6 +393,10 @@ class SwarmNodes:
         x[opening, 6:], p[opening, 6:, :], p[opening, :, 6:] = 0.0, 0.0, 0.0
         spread = np.einsum("bi,bj->bij", bias[opening], bias[opening])
         p[opening, 6:, 6:] = bias_cov[opening] + spread
+        if self._fresh is not None:  # the opened block is the node's own, new information
+            f = self._fresh
+            f[opening, 6:, :], f[opening, :, 6:] = 0.0, 0.0
+            f[opening, 6:, 6:] = p[opening, 6:, 6:]
         # close where the test passes and the error block itself no longer tells b from 0
         was_open = self.fix_suspect & ~failed
         b_nis = np.einsum("bi,bij,bj->b", x[:, 6:], inverse3(p[:, 6:, 6:], 1e-12), x[:, 6:])
@@ -384,6 +406,42 @@ class SwarmNodes:
             x[closing, 6:], p[closing, 6:, :], p[closing, :, 6:] = 0.0, 0.0, 0.0
         self.fix_suspect[closing] = False
         return np.where(self.fix_suspect, self.config.motion.accel_sigma_mps2, 0.0)
+
+    def broadcast(self, dt_s: float | None = None):
+        """What each row tells its neighbours after its step: (position (B, 3) m, covariance
+        (B, 3, 3) m^2, independent (B, 3, 3) m^2 or None, lead_s). ``predicted``
+        (NodeConfig.broadcast): the state carried by the motion model ``dt_s`` seconds
+        ahead (the model's default_dt_s when None; the fix error fading by its estimated
+        correlation), valid then, lead_s = dt_s; ``refined``: the state as refined, lead_s = 0.
+        ``independent`` (split intersection): the part of that covariance from the row's own
+        information of this epoch, which no neighbour can hold yet (fg_refine.ci), else None."""
+        cfg = self.config
+        if cfg.broadcast == "refined":
+            independent = None if self._fresh is None else self._fresh[:, :3, :3].copy()
+            return self.position.copy(), self.covariance.copy(), independent, 0.0
+        dt = cfg.motion.default_dt_s if dt_s is None else float(dt_s)
+        b = self.position.shape[0]
+        none = np.zeros(b, dtype=bool)
+        fe = self._fix_error(none, self._fix_sigma, dt, none)
+        x, p = motion.predict(*self.motion6, dt, cfg.motion.accel_sigma_mps2, fix_error=fe)
+        independent = None
+        if self._fresh is not None:
+            _, fresh = motion.predict(x, self._fresh, dt, cfg.motion.accel_sigma_mps2,
+                                      fix_error=fe)
+            independent = fresh[:, :3, :3].copy()
+        return x[:, :3].copy(), p[:, :3, :3].copy(), independent, dt
+
+    def _split_posterior(self, state6, sel: _Selection, weight, split, position, covariance):
+        """The filter after a split-intersection refinement, and the fresh part of its
+        covariance for the next epoch (fg_refine.motion.split_posterior)."""
+        x, p, (dependent, recent) = state6
+        omega, sigma_used = split
+        p_used = p + dependent * (1.0 / omega - 1.0)[:, None, None]
+        noise = noise_information(position, sel.position, np.where(sel.valid, sel.sigma, 1.0),
+                                  sigma_used, weight)
+        x, p, self._fresh = motion.split_posterior(x, p_used, p - dependent - recent, position,
+                                                   covariance, noise)
+        self.motion6 = (x, p)
 
     def _remember_fix(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
                       dt, new_regime) -> None:
@@ -405,23 +463,32 @@ class SwarmNodes:
         memory.forget(keys[np.isin(keys // self.id_space, rows)])
 
     def _refine(self, sel: _Selection, weight, has_nb, prior_pos, prior_cov, fix_available,
-                fix_position, fix_covariance):
-        """Step 4: (position, covariance, iterations, converged, cost, used) of every row."""
+                fix_position, fix_covariance, prior_independent=None):
+        """Step 4: (position, covariance, iterations, converged, cost, used, split) of every
+        row; split is (omega (B,), the range sigmas used (B, K)) of split intersection (omega
+        1 where nothing was solved), else None. ``prior_independent`` (B, 3, 3): the part of
+        each prior covariance no neighbour can hold (fg_refine.motion.split_prior)."""
         b = prior_pos.shape[0]
         position, covariance = np.empty((b, 3)), np.empty((b, 3, 3))
         iterations, converged = np.zeros(b, dtype=np.int64), np.ones(b, dtype=bool)
         cost, used = np.zeros(b), np.zeros(weight.shape, dtype=bool)
+        split = None
+        if self.config.refine.fusion == "split_intersection":
+            split = (np.ones(b), np.ones(weight.shape))
         solve = np.flatnonzero(has_nb)
         if solve.size:
-            cov = None if sel.covariance is None else sel.covariance[solve]
-            reported = None if sel.reported is None else sel.reported[solve]
+            def part(a):
+                return None if a is None else a[solve]
             res = refine_problems(BatchProblems(
                 prior_pos[solve], prior_cov[solve], sel.position[solve], sel.range[solve],
-                np.where(sel.valid, sel.sigma, 1.0)[solve], weight[solve], cov, reported),
+                np.where(sel.valid, sel.sigma, 1.0)[solve], weight[solve], part(sel.covariance),
+                part(sel.reported), part(prior_independent), part(sel.independent)),
                 self.config.refine, self.engine, with_cost=self.with_cost)
             position[solve], covariance[solve] = res.position, res.covariance
             iterations[solve], converged[solve] = res.iterations, res.converged
             cost[solve], used[solve] = res.cost, res.used
+            if split is not None:
+                split[0][solve], split[1][solve] = res.split.omega, res.split.sigma_used
         lonely = np.flatnonzero(~has_nb)
         if lonely.size:
             if self.config.no_neighbour_rule == "fix_or_previous":
@@ -432,7 +499,7 @@ class SwarmNodes:
                                               self.covariance[lonely])
             else:
                 position[lonely], covariance[lonely] = prior_pos[lonely], prior_cov[lonely]
-        return position, covariance, iterations, converged, cost, used
+        return position, covariance, iterations, converged, cost, used, split
 
     def step(self, fix_available: np.ndarray, fix_position: np.ndarray,
              fix_covariance: np.ndarray, fix_low_confidence: np.ndarray, cand: Candidates,
@@ -476,13 +543,17 @@ class SwarmNodes:
             n = min(cfg.max_neighbours, cand.ids.shape[1])
             again = np.argsort(flagged | ~sel.valid, axis=1, kind="stable")[:, :n]
             sel, weight, flagged = sel.take(again), weight[rows, again], flagged[rows, again]
-        position, covariance, iterations, converged, cost, used = self._refine(
+        shared = None if state6 is None or len(state6) == 2 else state6[2][0]
+        position, covariance, iterations, converged, cost, used, split = self._refine(
             sel, weight, has_nb, prior_pos, prior_cov, fix_available, fix_position,
-            fix_covariance)
+            fix_covariance, None if shared is None else (state6[1] - shared)[:, :3, :3])
         self.position, self.covariance = position, covariance
         self._flagged = np.where(checked.flagged, checked_ids, -1)
         self.has_state = np.ones(has_nb.size, dtype=bool)
-        if state6 is not None:
+        if shared is not None:
+            self._split_posterior(state6, sel, np.where(used, weight, 0.0), split, position,
+                                  covariance)
+        elif state6 is not None:
             self.motion6 = motion.condition_on_position(*state6, position, covariance)
         return SwarmStep(position.copy(), covariance.copy(), mode, prior_pos, prior_cov,
                          sel.ids, weight, flagged, used, used.sum(axis=1), iterations,

@@ -35,6 +35,10 @@ from .types import Neighbour, Prior, check_neighbours
 
 __all__ = ["ENGINES", "BatchProblems", "BatchResult", "pack", "refine_problems", "inverse3"]
 
+#: 1 - omega never goes below this in split intersection (a prior of weight 1 drops the
+#: neighbours' dependent parts; this keeps their variance finite instead of infinite).
+MIN_SPLIT = 1e-12
+
 #: The engines of the driver: numpy over all problems, or one GTSAM graph per problem.
 ENGINES = ("batch", "gtsam")
 
@@ -44,7 +48,10 @@ class BatchProblems:
     """B padded problems: prior_position (B, 3), prior_covariance (B, 3, 3), positions (B, K, 3),
     ranges (B, K), sigmas (B, K) and weights (B, K); weight 0 marks padding or a dropped
     neighbour (its other entries are ignored). ``covariances`` (B, K, 3, 3), the neighbours'
-    reported covariances (0 where ``reported`` (B, K) is False), or None when none reported."""
+    reported covariances (0 where ``reported`` (B, K) is False), or None when none reported.
+    For ``fusion = "split_intersection"`` (fg_refine.ci): ``prior_independent`` (B, 3, 3) the
+    part of each prior covariance that no neighbour can have seen, and ``independent`` (B, K,
+    3, 3) the same part of each reported covariance (None: all of it may be shared)."""
 
     prior_position: np.ndarray
     prior_covariance: np.ndarray
@@ -54,6 +61,8 @@ class BatchProblems:
     weights: np.ndarray
     covariances: np.ndarray | None = None
     reported: np.ndarray | None = None
+    prior_independent: np.ndarray | None = None
+    independent: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         b = self.prior_position.shape[0]
@@ -62,6 +71,10 @@ class BatchProblems:
                   "positions": (b, k, 3), "ranges": (b, k), "sigmas": (b, k), "weights": (b, k)}
         if self.covariances is not None:
             shapes.update(covariances=(b, k, 3, 3), reported=(b, k))
+        if self.prior_independent is not None:
+            shapes.update(prior_independent=(b, 3, 3))
+        if self.independent is not None:
+            shapes.update(independent=(b, k, 3, 3))
         for name, shape in shapes.items():
             if getattr(self, name).shape != shape:
                 raise FgRefineError(f"BatchProblems.{name} must have shape {shape}, "
@@ -73,10 +86,21 @@ class BatchProblems:
                                getattr(self, f.name)[idx] for f in fields(self)))
 
 
+@dataclass(frozen=True)
+class SplitSolve:
+    """What split intersection weighed: omega (B,) the weight of the prior's dependent part,
+    the prior covariance the graph used (B, 3, 3) and the range sigmas it used (B, K)."""
+
+    omega: np.ndarray
+    prior_used: np.ndarray
+    sigma_used: np.ndarray
+
+
 @dataclass
 class BatchResult:
     """position (B, 3), covariance (B, 3, 3), iterations (B,), converged (B,), cost (B,) and
-    used (B, K): the neighbours that entered the graph (weight > 0)."""
+    used (B, K): the neighbours that entered the graph (weight > 0); ``split`` the
+    :class:`SplitSolve` of split intersection (None for the other fusions)."""
 
     position: np.ndarray
     covariance: np.ndarray
@@ -84,6 +108,7 @@ class BatchResult:
     converged: np.ndarray
     cost: np.ndarray
     used: np.ndarray
+    split: SplitSolve | None = None
 
 
 def pack(priors: Sequence[Prior], neighbour_lists: Sequence[Sequence[Neighbour]]) -> BatchProblems:
@@ -352,6 +377,8 @@ def refine_problems(problems: BatchProblems, config: RefineConfig, engine: str =
     if engine not in ENGINES:
         raise FgRefineError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     pb = problems
+    if config.fusion == "split_intersection":
+        return _split_solve(pb, config, engine, with_cost)
     if config.neighbour_uncertainty == "inflate":
         pb = BatchProblems(pb.prior_position, pb.prior_covariance, pb.positions, pb.ranges,
                            inflate(pb, config.unreported_variance_m2), pb.weights)
@@ -371,3 +398,36 @@ def refine_problems(problems: BatchProblems, config: RefineConfig, engine: str =
                                   pb.weights * (1.0 - w)[:, None]), config, engine, with_cost)
     return BatchResult(second.position, second.covariance, first.iterations + second.iterations,
                        first.converged & second.converged, second.cost, second.used)
+
+
+def _split_solve(pb: BatchProblems, config: RefineConfig, engine: str,
+                 with_cost: bool) -> BatchResult:
+    """Split covariance intersection (fg_refine.ci): omega from the prior's and the ranges'
+    independent and dependent variances on the line of sight at the prior mean, then one solve
+    with the prior at A_0 + D_0 / omega and each range at r^A + r^D / (1 - omega). A prior
+    without an independent part given is all dependent, and so is a neighbour's report."""
+    from .ci import split_weight
+
+    a0 = pb.prior_independent if pb.prior_independent is not None else \
+        np.zeros_like(pb.prior_covariance)
+    d0 = pb.prior_covariance - a0
+    r_ind = pb.sigmas**2 + config.unreported_variance_m2
+    r_dep = np.zeros_like(pb.sigmas)
+    if pb.covariances is not None:
+        ind = pb.independent if pb.independent is not None else np.zeros_like(pb.covariances)
+        los_ind = line_of_sight_variance(pb.prior_position, pb.positions, ind)
+        los_all = line_of_sight_variance(pb.prior_position, pb.positions, pb.covariances)
+        r_ind = np.where(pb.reported, pb.sigmas**2 + np.maximum(los_ind, 0.0), r_ind)
+        r_dep = np.where(pb.reported, np.maximum(los_all - los_ind, 0.0), 0.0)
+    w = np.ones(pb.prior_position.shape[0])
+    active = (pb.weights > 0.0).any(axis=1)
+    if active.any():
+        w[active] = split_weight(a0[active], d0[active], pb.prior_position[active],
+                                 pb.positions[active], r_ind[active], r_dep[active],
+                                 pb.weights[active])
+    prior = a0 + d0 / w[:, None, None]
+    sigma = np.sqrt(r_ind + r_dep / np.maximum(1.0 - w, MIN_SPLIT)[:, None])
+    res = _solve(BatchProblems(pb.prior_position, prior, pb.positions, pb.ranges, sigma,
+                               pb.weights), config, engine, with_cost)
+    res.split = SplitSolve(w, prior, sigma)
+    return res

@@ -48,7 +48,9 @@ class Messages:
     as run * N + uav, send (P,) the sender's UAV index, range_m (P,) and sigma_m (P,) the
     measured range and its sigma, quality (P,) q_ij, rep_pos (P, 3) and rep_cov (P, 3, 3) the
     reported state, no_cov (P,) senders that report no covariance, malicious (P,) the truth
-    about the sender."""
+    about the sender; rep_ind (P, 3, 3) the independent part of the reported covariance
+    (fg_refine.SwarmNodes.broadcast; a malicious sender claims all of it), or None where the
+    estimator broadcasts none."""
 
     recv: np.ndarray
     send: np.ndarray
@@ -59,6 +61,7 @@ class Messages:
     rep_cov: np.ndarray
     no_cov: np.ndarray
     malicious: np.ndarray
+    rep_ind: np.ndarray | None = None
 
 
 @dataclass
@@ -275,8 +278,10 @@ class SimWorld:
             q[sl], arrived[sl] = self.links[r].quality(i[sl], j[sl], dist[sl], d.rng["links"])
         return q, arrived
 
-    def epoch(self, t: int, broadcast_pos: np.ndarray, broadcast_cov: np.ndarray) -> Epoch:
-        """Epoch t, given what every UAV broadcast at the end of epoch t - 1."""
+    def epoch(self, t: int, broadcast_pos: np.ndarray, broadcast_cov: np.ndarray,
+              broadcast_ind: np.ndarray | None = None) -> Epoch:
+        """Epoch t, given what every UAV broadcast at the end of epoch t - 1 (positions,
+        covariances and, or None, their independent parts: (R, N, 3) and (R, N, 3, 3))."""
         measured_vel = self._move(t)
         fix_pos, fix_cov, available, cold = self._fixes(t)
         run_of, i, j, dist, sig, noisy = self._ranges(t)
@@ -291,8 +296,11 @@ class SimWorld:
         rep_cov = broadcast_cov[run_of, j]
         if spoof_cov is not None:
             rep_cov = np.where(bad[:, None, None], spoof_cov[run_of, j], rep_cov)
+        rep_ind = None
+        if broadcast_ind is not None:
+            rep_ind = np.where(bad[:, None, None], rep_cov, broadcast_ind[run_of, j])
         msgs = Messages(run_of * self.n + i, j, noisy, sig, q, rep_pos, rep_cov,
-                        bad & ~has_cov[run_of], bad)
+                        bad & ~has_cov[run_of], bad, rep_ind)
         if self.log is not None:
             self._log(t, msgs, dist)
         dt = self.scenario.world.dt_s

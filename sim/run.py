@@ -225,8 +225,9 @@ def frame_of(arrays: dict[str, np.ndarray]) -> pd.DataFrame:
     return frame
 
 
-def _candidates(ep: Epoch, b: int, with_covariance: bool) -> fr.Candidates:
-    """The messages as each receiver's padded candidate row (sender order)."""
+def _candidates(ep: Epoch, b: int, with_covariance: bool, lead_s: float = 0.0) -> fr.Candidates:
+    """The messages as each receiver's padded candidate row (sender order); ``lead_s``: how far
+    ahead of the epoch they were composed the broadcasts are valid (predicted ones: dt)."""
     m = ep.messages
     counts = np.bincount(m.recv, minlength=b)
     width = max(1, int(counts.max()) if counts.size else 1)
@@ -238,12 +239,15 @@ def _candidates(ep: Epoch, b: int, with_covariance: bool) -> fr.Candidates:
         out[m.recv, slot] = values
         return out
 
-    cov = None
+    cov = ind = None
     if with_covariance:
         cov = padded(np.where(m.no_cov[:, None, None], np.nan, m.rep_cov), np.nan)
+        if m.rep_ind is not None:
+            ind = padded(np.where(m.no_cov[:, None, None], np.nan, m.rep_ind), np.nan)
     return fr.Candidates(padded(m.send, -1, np.int64), padded(m.rep_pos, 0.0),
                          padded(m.range_m, 0.0), padded(m.sigma_m, 1.0),
-                         padded(m.quality, 0.0), np.full((b, width), ep.stamp), cov)
+                         padded(m.quality, 0.0), np.full((b, width), ep.stamp + lead_s), cov,
+                         independent=ind)
 
 
 class _Columns:
@@ -405,14 +409,19 @@ def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 
     columns = _Columns(sw, seeds, w.epochs, run_offset, cramer_rao)
     honest = columns.honest
     broadcast_pos, broadcast_cov = sw.initial.copy(), sw.initial_cov.copy()
+    broadcast_ind = estimator.initial_independent(broadcast_cov)
     for t in range(w.epochs):
-        ep = sw.epoch(t, broadcast_pos, broadcast_cov)
+        ep = sw.epoch(t, broadcast_pos, broadcast_cov, broadcast_ind)
         step = estimator.step(ep)
         columns.write(ep, step, broadcast_cov)
-        broadcast_pos = np.where(honest[..., None], step.position.reshape(broadcast_pos.shape),
+        pos, cov, ind = estimator.broadcast(step)
+        broadcast_pos = np.where(honest[..., None], pos.reshape(broadcast_pos.shape),
                                  broadcast_pos)
-        broadcast_cov = np.where(honest[..., None, None],
-                                 step.covariance.reshape(broadcast_cov.shape), broadcast_cov)
+        broadcast_cov = np.where(honest[..., None, None], cov.reshape(broadcast_cov.shape),
+                                 broadcast_cov)
+        if ind is not None:
+            broadcast_ind = np.where(honest[..., None, None], ind.reshape(broadcast_cov.shape),
+                                     broadcast_ind)
     if estimator.smoother:
         columns.rewrite_refined(*estimator.smoothed())
     return columns.out
@@ -442,6 +451,7 @@ class _Estimator:
                                        (b, 3, 3))
         self.central = scenario.refine.preset in CENTRALIZED_PRESETS
         self.smoother = False
+        self.lead_s = 0.0  # how far ahead the last broadcasts are valid (s)
         if self.central:
             config = scenario.refine.centralized_config(platform_accel_sigma(scenario, sw.world),
                                                         scenario.motion.init_speed_sigma_mps)
@@ -455,9 +465,26 @@ class _Estimator:
                                        engine=backend)
             self.with_covariance = config.reads_reported_covariance
 
+    def initial_independent(self, initial_cov: np.ndarray) -> np.ndarray | None:
+        """The independent part of the states broadcast before epoch 0 (R, N, 3, 3): all of
+        each initial covariance (every UAV's start is its own), where the nodes split."""
+        if self.central or self.nodes._fresh is None:
+            return None
+        return initial_cov.copy()
+
+    def broadcast(self, step: fr.SwarmStep):
+        """What the UAVs broadcast at the end of the epoch: (position, covariance, independent
+        part or None), flat over runs x UAVs (fg_refine.SwarmNodes.broadcast; the centre's
+        estimates carry no message)."""
+        if self.central:
+            return step.position, step.covariance, None
+        position, covariance, independent, self.lead_s = self.nodes.broadcast(
+            self.sw.scenario.world.dt_s)
+        return position, covariance, independent
+
     def step(self, ep: Epoch) -> fr.SwarmStep:
         b = self.b
-        cand = _candidates(ep, b, self.with_covariance)
+        cand = _candidates(ep, b, self.with_covariance, self.lead_s)
         vel_cov = None if ep.measured_vel is None else self.vel_cov
         if not self.central:  # malicious rows have no candidates: they keep their prior
             return self.nodes.step(ep.available.reshape(b), ep.fix_pos.reshape(b, 3),
