@@ -17,7 +17,14 @@ the motion model's sigma_a). Whitened by the reported covariance, q_t = D_t^T Si
 g chi-square with 3 degrees of freedom plus the motion's share, sigma_a^2 dt^4 tr(Sigma^-1). The
 estimate is robust (a jump or an outlier fix spoils two samples, not the estimate):
 
-    g^ = median_t(q_t - sigma_a^2 dt^4 tr(Sigma_t^-1)) / m_3,     m_3 = median of chi2_3,
+    g^ = median_t(q_t - sigma_a^2 dt^4 tr(Sigma_t^-1)) / m_3 * (1 + z s / sqrt(n)),
+
+with m_3 the median of chi2_3, n the samples, s = 1 / (2 f(m_3) m_3) the relative standard
+error of a median of chi2_3 samples times sqrt(n) (f the chi2_3 density) and z = 1.645: g at its
+one-sided 95 % upper limit, so that rho^ is a lower limit and white fixes are found white (a
+correlation is used as far as the samples show it, no further: with rho^ = 0.3 on white fixes
+the filter would count their differences as more exact than they are), and
+
     rho^ = 2 - sqrt(1 + max(g^, g_0) / 2)   (the root of g(rho) = g^ in [0, 1]),
 
 clipped at 0. g_0 = median_t(sigma_a^2 dt^4 tr(Sigma_t^-1)) / 3 is the statistic's resolution:
@@ -33,13 +40,24 @@ A slow drift of the fix (a spoofer's) has no second difference and does not move
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["FixCorrelation", "CHI2_3_MEDIAN", "MEMORY", "rho_from_g"]
+__all__ = ["FixCorrelation", "CHI2_3_MEDIAN", "MEDIAN_SE", "CONFIDENCE_Z", "MEMORY",
+           "rho_from_g"]
 
 #: The median of a chi-square variable with 3 degrees of freedom (regularised gamma P(3/2, x/2)
 #: = 1/2; tests/test_fixerror.py checks it against fg_refine.integrity's chi-square CDF).
 CHI2_3_MEDIAN = 2.365973884375338
+#: The standard error of the median of n chi2_3 samples relative to that median, times sqrt(n):
+#: 1 / (2 f(m_3) m_3), f(x) = sqrt(x) exp(-x / 2) / sqrt(2 pi) the chi2_3 density (the
+#: asymptotic variance of a sample median is 1 / (4 n f(m)^2)); 1.1241.
+MEDIAN_SE = 1.0 / (2.0 * math.sqrt(CHI2_3_MEDIAN / (2.0 * math.pi))
+                   * math.exp(-CHI2_3_MEDIAN / 2.0) * CHI2_3_MEDIAN)
+#: One-sided 95 % normal quantile: g^ is taken at its upper confidence limit, so that white
+#: fixes are found white (a correlation is used only as far as the samples show it).
+CONFIDENCE_Z = 1.6449
 #: The samples of q_t each UAV keeps (a memory bound: a receiver whose error changes character
 #: is followed within this many epochs; the median of 32 three-dof samples is within about
 #: 20 % of g).
@@ -90,6 +108,8 @@ class FixCorrelation:
             self._count[rows] += 1
             self._dt[rows] = dt_s
             g = np.nanmedian(self._samples[rows], axis=1) / CHI2_3_MEDIAN
+            n = np.minimum(self._count[rows], MEMORY)
+            g = g * (1.0 + CONFIDENCE_Z * MEDIAN_SE / np.sqrt(n))
             floor = np.nanmedian(self._motion[rows], axis=1) / 3.0
             self.rho1[rows] = rho_from_g(np.maximum(g, floor))
         self._last[1] = np.where(avail[:, None], self._last[0], np.nan)

@@ -40,7 +40,9 @@ correlation rho (estimated online, fg_refine.fixerror):
     predict    b <- rho b,  P <- F P F^T + Q with the b rows and columns of F P F^T times rho
                and Q_bb = (1 - rho^2) Sigma (rho = 1 while the fix is suspect: a spoofer's
                offset does not fade);
-    fix        z = p + b exactly (H = [I 0 I], R = 0: the error is the state b);
+    fix        z = p + b exactly (H = [I 0 I], R = 0: the error is the state b); while the fix
+               is suspect b is the spoofer's offset and R = (1 - rho^2) Sigma the part of the
+               receiver's error that is new each epoch;
     new error  when the receiver starts a new accuracy regime (its first fix, a re-acquisition),
                b restarts at 0 with P_bb = Sigma, uncorrelated with (p, v).
 
@@ -88,11 +90,15 @@ def initial_motion(position, covariance, speed_sigma_mps: float):
 class FixError:
     """The fix-error process of B rows for one epoch (the module docstring): ``rho`` (B,) its
     lag-one correlation, ``sigma`` (B, 3, 3) m^2 its stationary covariance, ``restart`` (B,)
-    rows whose receiver starts a new error now."""
+    rows whose receiver starts a new error now, ``noise`` (B, 3, 3) m^2 or None: the fix's own
+    measurement noise beside b (0 when b is its whole error; while the fix is suspect b is a
+    spoofer's offset that does not fade, rho = 1, and the receiver's error of each epoch that
+    the offset cannot carry is this noise, (1 - rho^2) Sigma with rho the estimated one)."""
 
     rho: np.ndarray
     sigma: np.ndarray
     restart: np.ndarray
+    noise: np.ndarray | None = None
 
 
 def restart_fix_error(x, p6, rows, sigma) -> None:
@@ -308,7 +314,7 @@ def _carry_moving(model, state6, has_state, fix_available, fix_position, fix_cov
     if fix_error is not None:
         restart = np.flatnonzero(fix_error.restart & has_state)
         restart_fix_error(x, p6, restart, fix_error.sigma[restart])
-        r = np.zeros_like(fix_covariance)
+        r = np.zeros_like(fix_covariance) if fix_error.noise is None else fix_error.noise
         for c in parts or ():  # a new error is new information
             c[restart, _B, :], c[restart, :, _B] = 0.0, 0.0
     fused = np.flatnonzero(fix_available & has_state)

@@ -246,13 +246,17 @@ class SwarmNodes:
 
     def _fix_error(self, fix_available, fix_cov, dt_s, new_regime):
         """This epoch's fix-error process (motion.FixError) with the estimated correlation (1,
-        no fading, where the fix is suspect), or None without an estimated fix error."""
+        no fading, where the fix is suspect, and the receiver's new error of each epoch then a
+        noise of the fix), or None without an estimated fix error."""
         if self.fix_correlation is None:
             return None
         dt = self.config.motion.default_dt_s if dt_s is None else dt_s
-        rho = np.where(self.fix_suspect, 1.0, self.fix_correlation.rho(dt))
+        estimated = self.fix_correlation.rho(dt)
         sigma = np.where(fix_available[:, None, None], fix_cov, self._fix_sigma)
-        return motion.FixError(rho, sigma, new_regime)
+        noise = np.where(self.fix_suspect[:, None, None],
+                         (1.0 - estimated**2)[:, None, None] * sigma, 0.0)
+        return motion.FixError(np.where(self.fix_suspect, 1.0, estimated), sigma, new_regime,
+                               noise)
 
     def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
                   dt_s: float | None = None, velocity=None, velocity_cov=None,

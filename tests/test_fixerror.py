@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 import fg_refine as fr
 from fg_refine import motion
-from fg_refine.fixerror import CHI2_3_MEDIAN, FixCorrelation, rho_from_g
+from fg_refine.fixerror import CHI2_3_MEDIAN, MEDIAN_SE, FixCorrelation, rho_from_g
 from fg_refine.integrity import chi2_cdf
 
 FAST = settings(max_examples=40, deadline=None)
@@ -42,6 +42,14 @@ def test_the_chi_square_median_is_the_median():
     assert chi2_cdf(CHI2_3_MEDIAN, 3) == pytest.approx(0.5, abs=1e-12)
 
 
+def test_the_median_standard_error_by_simulation():
+    """The relative standard error of the median of n chi2_3 samples is MEDIAN_SE / sqrt(n)
+    (asymptotically): 20,000 medians of 200 samples agree within 3 %."""
+    rng = np.random.default_rng(1)
+    medians = np.median(rng.chisquare(3, (20_000, 200)), axis=1)
+    assert np.std(medians) / CHI2_3_MEDIAN * np.sqrt(200) == pytest.approx(MEDIAN_SE, rel=0.03)
+
+
 @FAST
 @given(st.floats(0.0, 1.0))
 def test_rho_from_g_inverts_the_second_difference_variance(rho):
@@ -49,17 +57,22 @@ def test_rho_from_g_inverts_the_second_difference_variance(rho):
     assert rho_from_g(g) == pytest.approx(rho, abs=1e-9)
 
 
-@pytest.mark.parametrize("rho", [0.0, 0.5, 0.9, 0.967])
-def test_the_estimate_recovers_the_correlation_of_moving_receivers(rho):
+@pytest.mark.parametrize(("rho", "below"), [(0.0, 0.0), (0.5, 0.15), (0.9, 0.04), (0.967, 0.015)])
+def test_the_estimate_recovers_the_correlation_of_moving_receivers(rho, below):
     """3,000 receivers on platforms that accelerate at 0.3 m/s^2 per axis, errors of lag-one
-    correlation rho: the median estimate after 30 epochs is within 0.03 of rho (0.06 above 0
-    for white errors, where the estimate is clipped at 0 and its median sits just above)."""
+    correlation rho, 30 epochs: the estimate is a lower confidence limit (g at its one-sided
+    95 % upper limit), so most receivers find at most the true rho and the median lies a little
+    below it (measured: 0 / 0.359 / 0.868 / 0.957, 12-18 % above the truth); white errors are
+    found white (median 0, 90th percentile 0.04)."""
     rng = np.random.default_rng(5)
     b, t, accel = 3000, 30, 0.3
     v = rng.normal(0.0, 1.0, (b, 3)) + np.cumsum(rng.normal(0.0, accel, (t, b, 3)), axis=0)
     truth = np.cumsum(v, axis=0)
-    est = _estimate(truth + _gm_errors(rng, rho, t, b), accel)
-    assert np.median(est.rho(1.0)) == pytest.approx(rho, abs=0.03 if rho else 0.06)
+    est = _estimate(truth + _gm_errors(rng, rho, t, b), accel).rho(1.0)
+    assert rho - below <= np.median(est) <= rho + 1e-12
+    assert np.mean(est > rho) < 0.2
+    if rho == 0.0:
+        assert np.percentile(est, 90) < 0.05
 
 
 def test_a_jump_of_the_fix_spoils_two_samples_not_the_estimate():
