@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from . import bench_centralized, bench_integrity, bench_refine, bench_sweeps
+from . import bench_centralized, bench_fixerror, bench_integrity, bench_refine, bench_sweeps
 
 
 def main() -> int:
@@ -11,6 +11,8 @@ def main() -> int:
     bench_integrity.main([])
     print()
     bench_centralized.main([])
+    print()
+    bench_fixerror.main()
     print()
     for what in ("reproduce", "parallel", "scaling"):
         bench_sweeps.main([what])
