@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import line_of_sight
+
 __all__ = ["intersection_weight", "range_information", "weight_after_solve", "split_weight",
            "noise_information"]
 
@@ -93,13 +95,6 @@ SPLIT_ITERATIONS = 40
 _GOLD = 0.5 * (5.0**0.5 - 1.0)
 
 
-def _line_of_sight(origin: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """Unit vectors (B, K, 3) from ``positions`` to ``origin`` (B, 3) (0 where they meet)."""
-    d = origin[:, None, :] - positions
-    n = np.sqrt(np.einsum("bkd,bkd->bk", d, d))
-    return d / np.where(n > 0.0, n, 1.0)[..., None]
-
-
 def _split_trace(w, a0, d0, u, r_ind, r_dep, weights):
     """tr Sigma(omega) of the block comment above, for one omega per row."""
     prior = a0 + d0 / w[:, None, None]
@@ -113,7 +108,7 @@ def split_weight(prior_independent, prior_dependent, prior_position, positions, 
     """omega (B,) of split covariance intersection (the block comment above): A_0, D_0 (B, 3, 3)
     m^2, the prior mean (B, 3), the neighbours' positions (B, K, 3), the ranges' independent and
     dependent variances (B, K) m^2 and their weights (B, K) (0: no factor)."""
-    u = _line_of_sight(np.asarray(prior_position, dtype=float), np.asarray(positions, float))
+    u, _ = line_of_sight(np.asarray(prior_position, dtype=float), np.asarray(positions, float))
     args = (prior_independent, prior_dependent, u, r_independent, r_dependent, weights)
     b = u.shape[0]
     lo, hi = np.full(b, MIN_WEIGHT), np.full(b, 1.0 - MIN_WEIGHT)
@@ -129,6 +124,6 @@ def noise_information(position, positions, sigma_noise, sigma_used, weights) -> 
     sum_k w_k u_k u_k^T sigma_k^2 / s_k^4 (B, 3, 3), s_k the sigma the graph used (B, K), sigma_k
     the range's own (B, K), w_k the weight (0 for factors that did not enter). It is the part of
     the posterior's information that no neighbour holds (fg_refine.motion.condition_split)."""
-    u = _line_of_sight(np.asarray(position, dtype=float), np.asarray(positions, dtype=float))
+    u, _ = line_of_sight(np.asarray(position, dtype=float), np.asarray(positions, dtype=float))
     share = weights * sigma_noise**2 / sigma_used**4
     return np.einsum("bk,bki,bkj->bij", share, u, u)

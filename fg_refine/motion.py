@@ -62,7 +62,7 @@ import numpy as np
 from .config import ConstantVelocity, RandomWalk, Static
 
 __all__ = ["initial_motion", "predict", "update", "condition_on_position", "carry",
-           "fuse_with_prediction", "start", "FixError", "restart_fix_error", "split_prior",
+           "fuse_with_prediction", "start", "FixError", "split_prior",
            "split_posterior"]
 
 _P = slice(0, 3)
@@ -101,7 +101,7 @@ class FixError:
     noise: np.ndarray | None = None
 
 
-def restart_fix_error(x, p6, rows, sigma) -> None:
+def _restart_fix_error(x, p6, rows, sigma) -> None:
     """b = 0 with P_bb = ``sigma`` (rows', (m, 3, 3)), uncorrelated with (p, v), in place."""
     x[rows, _B] = 0.0
     p6[rows, _B, :] = 0.0
@@ -162,21 +162,21 @@ def update(x, p6, z, r, block: str = "position"):
     """Kalman update by a measurement z (3,) of the ``position`` or ``velocity`` block with
     covariance r (3, 3): K = P H^T (H P H^T + R)^-1, x + K (z - H x), P - K H P. ``fix``: a
     fix, which measures p + b on a 9-dimensional state (p on a 6-dimensional one)."""
+    return _update_parts(x, p6, z, r, block)[:2]
+
+
+def _update_parts(x, p6, z, r, block: str, parts=()):
+    """:func:`update`, and the covariance parts (each (..., n, n)) that it makes of P's parts
+    with the same gain: (I - K H) C (I - K H)^T each (the measurement's own noise K R K^T is
+    new, fresh information and belongs to none of them). Returns (x, P, parts)."""
     x = np.asarray(x, dtype=float)
     p6 = np.asarray(p6, dtype=float)
     gain, h, cross = _gain(p6, r, block)
     innov = np.asarray(z, dtype=float) - np.einsum("ij,...j->...i", h, x)
     x_new = x + np.einsum("...ij,...j->...i", gain, innov)
-    return x_new, _sym(p6 - gain @ np.swapaxes(cross, -1, -2))
-
-
-def _joseph(parts, p6, r, block: str):
-    """The covariance parts (each (..., n, n)) that an update would make of P's parts:
-    (I - K H) C (I - K H)^T each; the measurement's own noise K R K^T is new, fresh
-    information and belongs to none of them."""
-    gain, h, _ = _gain(p6, r, block)
-    m = np.eye(p6.shape[-1]) - gain @ h
-    return tuple(_sym(m @ c @ np.swapaxes(m, -1, -2)) for c in parts)
+    m = np.eye(p6.shape[-1]) - gain @ h if parts else None
+    new_parts = tuple(_sym(m @ c @ np.swapaxes(m, -1, -2)) for c in parts)
+    return x_new, _sym(p6 - gain @ np.swapaxes(cross, -1, -2)), new_parts
 
 
 def condition_on_position(x, p6, position, covariance):
@@ -305,25 +305,24 @@ def _carry_moving(model, state6, has_state, fix_available, fix_position, fix_cov
     parts = None if fresh is None else split_prior(state6, fresh, dt, fix_error)
     x, p6 = predict(*state6, dt, model.accel_sigma_mps2, bias_accel, fix_error)
     if velocity is not None:
-        if parts is not None:
-            parts = _joseph(parts, p6, velocity_cov, "velocity")
-        x, p6 = update(x, p6, velocity, velocity_cov, "velocity")
+        x, p6, moved = _update_parts(x, p6, velocity, velocity_cov, "velocity", parts or ())
+        parts = moved if parts is not None else None
     x, p6 = x.copy(), p6.copy()
     parts = None if parts is None else tuple(c.copy() for c in parts)
     r = fix_covariance
     if fix_error is not None:
         restart = np.flatnonzero(fix_error.restart & has_state)
-        restart_fix_error(x, p6, restart, fix_error.sigma[restart])
+        _restart_fix_error(x, p6, restart, fix_error.sigma[restart])
         r = np.zeros_like(fix_covariance) if fix_error.noise is None else fix_error.noise
         for c in parts or ():  # a new error is new information
             c[restart, _B, :], c[restart, :, _B] = 0.0, 0.0
     fused = np.flatnonzero(fix_available & has_state)
     if fused.size:
-        if parts is not None:
-            for c, new in zip(parts, _joseph(tuple(c[fused] for c in parts), p6[fused],
-                                             r[fused], "fix"), strict=True):
-                c[fused] = new
-        x[fused], p6[fused] = update(x[fused], p6[fused], fix_position[fused], r[fused], "fix")
+        x[fused], p6[fused], moved = _update_parts(
+            x[fused], p6[fused], fix_position[fused], r[fused], "fix",
+            tuple(c[fused] for c in parts or ()))
+        for c, new in zip(parts or (), moved, strict=True):
+            c[fused] = new
     new = np.flatnonzero(fix_available & ~has_state)
     if new.size:
         x_new, p_new = initial_motion(fix_position[new], fix_covariance[new],

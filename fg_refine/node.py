@@ -266,16 +266,21 @@ class SwarmNodes:
         (B, 3) m/s and ``velocity_cov`` (B, 3, 3): each row's measured velocity, or None;
         ``bias_accel`` (B,) m/s^2 the walk of each row's fix-error block (fg_refine.motion). Rows
         with neither fix nor state are NaN (see :meth:`step`)."""
-        cfg = self.config
         fix_available = np.asarray(fix_available, dtype=bool)
         mode, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
-        fix_error = self._fix_error(fix_available, fix_cov, dt_s,
-                                    self._new_regime(fix_available, fix_covariance))
-        pos, cov, state6 = motion.carry(cfg.motion, self.position, self.covariance, self.motion6,
-                                        self.has_state, fix_available, fix_position, fix_cov,
-                                        dt_s, velocity, velocity_cov, bias_accel, fix_error,
-                                        self._fresh)
+        pos, cov, state6 = self._prior(fix_available, fix_position, fix_cov,
+                                       self._new_regime(fix_available, fix_covariance), dt_s,
+                                       velocity, velocity_cov, bias_accel)
         return pos, cov, mode, state6
+
+    def _prior(self, fix_available, fix_position, fix_cov, new_regime, dt_s, velocity,
+               velocity_cov, bias_accel):
+        """:meth:`bootstrap` from the inflated fix covariances and the rows starting a new
+        regime: (prior mean, prior covariance, motion state)."""
+        fix_error = self._fix_error(fix_available, fix_cov, dt_s, new_regime)
+        return motion.carry(self.config.motion, self.position, self.covariance, self.motion6,
+                            self.has_state, fix_available, fix_position, fix_cov, dt_s,
+                            velocity, velocity_cov, bias_accel, fix_error, self._fresh)
 
     def _multilaterate(self, rows, cand: Candidates, now, prior_pos, prior_cov, mode, state6):
         """Rows with neither fix nor state start from multilateration (in place)."""
@@ -411,6 +416,12 @@ class SwarmNodes:
         self.fix_suspect[closing] = False
         return np.where(self.fix_suspect, self.config.motion.accel_sigma_mps2, 0.0)
 
+    @property
+    def splits(self) -> bool:
+        """Whether the nodes keep the independent part of their covariance (split intersection
+        with the constant-velocity filter), so that :meth:`broadcast` gives it."""
+        return self._fresh is not None
+
     def broadcast(self, dt_s: float | None = None):
         """What each row tells its neighbours after its step: (position (B, 3) m, covariance
         (B, 3, 3) m^2, independent (B, 3, 3) m^2 or None, lead_s). ``predicted``
@@ -430,8 +441,8 @@ class SwarmNodes:
         x, p = motion.predict(*self.motion6, dt, cfg.motion.accel_sigma_mps2, fix_error=fe)
         independent = None
         if self._fresh is not None:
-            _, fresh = motion.predict(x, self._fresh, dt, cfg.motion.accel_sigma_mps2,
-                                      fix_error=fe)
+            _, fresh = motion.predict(self.motion6[0], self._fresh, dt,
+                                      cfg.motion.accel_sigma_mps2, fix_error=fe)
             independent = fresh[:, :3, :3].copy()
         return x[:, :3].copy(), p[:, :3, :3].copy(), independent, dt
 
@@ -447,11 +458,11 @@ class SwarmNodes:
                                                    covariance, noise)
         self.motion6 = (x, p)
 
-    def _remember_fix(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
-                      dt, new_regime) -> None:
-        """After the prior: each row's last fix variance and covariance, and the fix-error
-        correlation's new sample (fg_refine.fixerror)."""
-        _, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
+    def _remember_fix(self, fix_available, fix_position, fix_covariance, fix_cov, dt,
+                      new_regime) -> None:
+        """After the prior: each row's last fix variance (of the reported covariance) and
+        covariance (``fix_cov``, after the inflation), and the fix-error correlation's new
+        sample (fg_refine.fixerror)."""
         trace = np.trace(np.asarray(fix_covariance, dtype=float), axis1=1, axis2=2)
         self._fix_trace = np.where(fix_available, trace, self._fix_trace)
         self._fix_sigma = np.where(fix_available[:, None, None], fix_cov, self._fix_sigma)
@@ -523,11 +534,11 @@ class SwarmNodes:
             if self.motion6 is None:  # no filter to carry the fix's error: drop a suspect fix
                 fix_available = fix_available & ~self.fix_suspect
                 bias_accel = None
-        prior_pos, prior_cov, mode, state6 = self.bootstrap(
-            fix_available, fix_position, fix_covariance, fix_low_confidence, dt, velocity,
-            velocity_cov, bias_accel)
-        self._remember_fix(fix_available, fix_position, fix_covariance, fix_low_confidence, dt,
-                           new_regime)
+        mode, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
+        prior_pos, prior_cov, state6 = self._prior(fix_available, fix_position, fix_cov,
+                                                   new_regime, dt, velocity, velocity_cov,
+                                                   bias_accel)
+        self._remember_fix(fix_available, fix_position, fix_covariance, fix_cov, dt, new_regime)
         stateless = np.flatnonzero(~fix_available & ~self.has_state)
         if stateless.size:
             self._multilaterate(stateless, cand, now, prior_pos, prior_cov, mode, state6)

@@ -468,7 +468,7 @@ class _Estimator:
     def initial_independent(self, initial_cov: np.ndarray) -> np.ndarray | None:
         """The independent part of the states broadcast before epoch 0 (R, N, 3, 3): all of
         each initial covariance (every UAV's start is its own), where the nodes split."""
-        if self.central or self.nodes._fresh is None:
+        if self.central or not self.nodes.splits:
             return None
         return initial_cov.copy()
 
