@@ -88,9 +88,9 @@ def compute(task: Task) -> dict:
     """Run one chunk (the function every executor calls); columns, not yet a table."""
     scenario = sim.Scenario.from_dict(task.scenario)
     cramer_rao = task.reducer == "rows"  # the reduced tables never read the bound columns
-    if task.backend == "batch":
+    if task.backend != "gtsam":
         out = sim.run_many_arrays(scenario, list(task.seeds), run_offset=task.offset,
-                                  cramer_rao=cramer_rao)
+                                  backend=task.backend, cramer_rao=cramer_rao)
     else:  # one UavNode graph per UAV and epoch, a run at a time
         parts = [sim.run_many_arrays(scenario, [s], run_offset=task.offset + k,
                                      backend="gtsam", cramer_rao=cramer_rao)

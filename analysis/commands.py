@@ -93,8 +93,8 @@ def _common() -> argparse.ArgumentParser:
                         help="scenario TOML; keys left out take the published values")
     _output_options(common, "no progress bar")
     common.add_argument("--backend", choices=sim.BACKENDS, default="batch",
-                        help="solver engine: batch (vectorised numpy, default) or gtsam (one "
-                        "GTSAM graph per UAV)")
+                        help="solver engine: batch (vectorised numpy, default), compiled (the same "
+                        "bits, in machine code) or gtsam (one GTSAM graph per UAV)")
     return common
 
 

@@ -1,4 +1,4 @@
-"""Per-call time of ``refine_uav`` (GTSAM path, paper preset) against the published per-UAV loop.
+"""Per-call time of ``refine_uav`` (GTSAM path and compiled engine) against the published loop.
 
     python -m benchmarks.bench_refine [--calls 3000] [--repeats 7] [--neighbours 6] [--seed 0]
 
@@ -89,15 +89,23 @@ def main(argv=None) -> int:
     paper = fr.RefineConfig.paper()
     typed = [(prior, nbs, paper) for _, (prior, nbs) in problems]
     default = [(prior, nbs) for _, (prior, nbs) in problems]
-    # warm up both paths
+    compiled = [(prior, nbs, paper, "compiled") for _, (prior, nbs) in problems]
+    compiled_default = [(prior, nbs, None, "compiled") for _, (prior, nbs) in problems]
+
+    def by_engine(prior, nbs, config, engine):
+        return fr.refine_uav(prior, nbs, config, engine=engine)
+
+    # warm up every path (the compiled engine's first call loads numba's cache: ~0.3 s)
     time_per_call(published_loop, raw[:200])
     time_per_call(fr.refine_uav, typed[:200])
-    base, gtsam_paper, gtsam_default = [], [], []
+    time_per_call(by_engine, compiled[:200])
+    base, gtsam_paper, gtsam_default, comp_paper, comp_default = [], [], [], [], []
     for _ in range(args.repeats):
         base.append(time_per_call(published_loop, raw))
         gtsam_paper.append(time_per_call(fr.refine_uav, typed))
         gtsam_default.append(time_per_call(fr.refine_uav, default))
-    ratios = [g / b for g, b in zip(gtsam_paper, base, strict=True)]
+        comp_paper.append(time_per_call(by_engine, compiled))
+        comp_default.append(time_per_call(by_engine, compiled_default))
 
     def fmt(xs):
         us = sorted(x * 1e6 for x in xs)
@@ -110,10 +118,13 @@ def main(argv=None) -> int:
     print(f"published loop (numpy)      : {fmt(base)}")
     print(f"refine_uav, paper preset    : {fmt(gtsam_paper)}")
     print(f"refine_uav, default preset  : {fmt(gtsam_default)}")
-    r = sorted(ratios)
-    print(f"ratio paper/published       : min {r[0]:.3f}  median {statistics.median(r):.3f}  "
-          f"max {r[-1]:.3f} over repeats; ratio of medians "
-          f"{statistics.median(gtsam_paper) / statistics.median(base):.3f}  (target <= 0.5)")
+    print(f"engine='compiled', paper    : {fmt(comp_paper)}")
+    print(f"engine='compiled', default  : {fmt(comp_default)}")
+    for label, xs in (("gtsam", gtsam_paper), ("compiled", comp_paper)):
+        r = sorted(x / b for x, b in zip(xs, base, strict=True))
+        print(f"ratio paper/published, {label:8s}: min {r[0]:.3f}  median "
+              f"{statistics.median(r):.3f}  max {r[-1]:.3f} over repeats; ratio of medians "
+              f"{statistics.median(xs) / statistics.median(base):.3f}  (target <= 0.35)")
     return 0
 
 

@@ -31,23 +31,24 @@ def _fmt(xs: list[float], unit: str = "s") -> str:
     return f"min {xs[0]:.2f}  median {statistics.median(xs):.2f}  max {xs[-1]:.2f} {unit}"
 
 
-def _three(runner: Runner | None, runs: int = 100, seed: int = 1, chunk_runs: int = 100) -> float:
-    options = an.RunOptions(runner=runner, chunk_runs=chunk_runs)
+def _three(runner: Runner | None, runs: int = 100, seed: int = 1, chunk_runs: int = 100,
+           backend: str = "batch") -> float:
+    options = an.RunOptions(runner=runner, chunk_runs=chunk_runs, backend=backend)
     start = time.perf_counter()
     an.reproduce(runs=runs, seed=seed, options=options)
     return time.perf_counter() - start
 
 
-def bench_reproduce(repeats: int) -> None:
+def bench_reproduce(repeats: int, backend: str) -> None:
     serial, pooled = [], []
     for _ in range(repeats):
-        serial.append(_three(None))
+        serial.append(_three(None, backend=backend))
         start = time.perf_counter()
         with Runner("process", 2) as runner:
-            _three(runner)
+            _three(runner, backend=backend)
         pooled.append(time.perf_counter() - start)
     print("the three experiments, 100 runs each (ensemble 100, cold start 100, sweep 6 x 2 x 100):")
-    print(f"  serial, batch backend          : {_fmt(serial)}")
+    print(f"  serial, {backend:8s} backend       : {_fmt(serial)}")
     print(f"  2-process pool (start included): {_fmt(pooled)}")
     print("  published code on these machines: about 60 s (paper-scenario.md); target 1/20 = 3 s")
 
@@ -140,11 +141,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--sizes", default="100,1000,10000")
-    ap.add_argument("--backend", default="batch", choices=("batch", "gtsam"))
+    ap.add_argument("--backend", default="batch", choices=("batch", "compiled", "gtsam"))
     args = ap.parse_args(argv)
     print(f"command: python -m benchmarks.bench_sweeps {' '.join(argv or sys.argv[1:])}")
     if args.what == "reproduce":
-        bench_reproduce(args.repeats)
+        bench_reproduce(args.repeats, args.backend)
     elif args.what == "parallel":
         bench_parallel(args.runs, args.repeats, args.backend)
     else:

@@ -42,7 +42,9 @@ def _kernel(e: np.ndarray, config: RefineConfig) -> tuple[np.ndarray, np.ndarray
     inside = a <= c
     t = 1.0 - (e / c) ** 2
     weight = np.where(inside, t * t, 0.0)
-    loss = np.where(inside, c * c / 6.0 * (1.0 - t**3), c * c / 6.0)
+    loss = np.where(inside, c * c / 6.0 * (1.0 - t * t * t), c * c / 6.0)  # not t**3: numpy's
+    # power and libm's differ in the last bit, and the compiled engine (fg_refine.compiled) must
+    # give the same bits
     return weight, loss
 
 

@@ -23,9 +23,9 @@ One epoch, per UAV:
    ``select_unflagged`` steps 2 and 3 swap: trust checks every fresh message, then the top n
    go to unflagged neighbours first.
 4. Refinement (Algorithm 1, fg_refine.solver) of the UAVs that kept a neighbour, by the
-   ``batch`` (numpy) or ``gtsam`` engine; the others keep their prior (or, by the published
-   rule, the raw fix or the previous state). With ConstantVelocity the refined position then
-   updates the velocity.
+   ``batch`` (numpy), ``compiled`` (the same driver in machine code) or ``gtsam`` engine; the
+   others keep their prior (or, by the published rule, the raw fix or the previous state).
+   With ConstantVelocity the refined position then updates the velocity.
 """
 
 from __future__ import annotations
@@ -163,7 +163,8 @@ class SwarmNodes:
     initial_position (B, 3), initial_covariance (B, 3, 3) : the states before the first epoch;
         a row of NaN has no state (its first epoch needs a fix, or multilateration).
     id_space : neighbour ids are integers in [0, id_space); trust keys are row * id_space + id.
-    engine : ``batch`` (numpy, all rows at once) or ``gtsam`` (one GTSAM graph per row).
+    engine : ``batch`` (numpy, all rows at once), ``compiled`` (the same bits, fg_refine.compiled)
+        or ``gtsam`` (one GTSAM graph per row).
     with_cost : also return each solve's graph error (``SwarmStep.cost``).
     tracker : a TrustTracker whose memory the nodes use (UavNode shares its own).
     """
@@ -641,7 +642,8 @@ class UavNode:
     ----------
     config : :class:`NodeConfig`; None takes the default, ``NodeConfig.paper()`` the published one.
     initial : the state before the first epoch (stands in for a missing first fix).
-    engine : ``gtsam`` (the per-UAV factor graph) or ``batch`` (the numpy engine).
+    engine : ``gtsam`` (the per-UAV factor graph), ``compiled`` (fg_refine.compiled: about 10x
+        faster a call) or ``batch`` (the numpy engine).
     """
 
     def __init__(self, config: NodeConfig | None = None,

@@ -13,7 +13,8 @@ __all__ = ["refine_uav"]
 
 
 def refine_uav(
-    prior: Prior, neighbours: Iterable[Neighbour], config: RefineConfig | None = None
+    prior: Prior, neighbours: Iterable[Neighbour], config: RefineConfig | None = None,
+    *, engine: str = "gtsam",
 ) -> RefinedState:
     """Refine one UAV's position from its prior and its neighbours' ranges (Algorithm 1).
 
@@ -29,6 +30,9 @@ def refine_uav(
     prior : the local fix (p~, Sigma~), used as given: Algorithm 2's inflation is the node's job.
     neighbours : the neighbours with their trust-weighted ``weight`` omega; weight 0 adds no factor.
     config : :class:`RefineConfig`; None takes the default.
+    engine : ``gtsam`` (the default: the graph above, linearised by GTSAM), ``compiled`` (the
+        same driver in machine code on the numpy engine's arithmetic: about 10x faster a call,
+        equal to the GTSAM path to 1e-8 m; fg_refine.compiled) or ``batch`` (numpy).
 
     Returns
     -------
@@ -44,5 +48,5 @@ def refine_uav(
     elif not isinstance(config, RefineConfig):
         raise FgRefineError(f"config must be a RefineConfig or None, got {config!r}")
     active = [nb for nb in check_neighbours(neighbours) if nb.weight > 0.0]
-    result = refine_problems(pack([prior], [active]), config, "gtsam")
+    result = refine_problems(pack([prior], [active]), config, engine)
     return RefinedState.of_result(result, 0, active)

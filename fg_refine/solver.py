@@ -18,7 +18,9 @@ The engine supplies H, g and the cost: ``batch`` computes them in numpy for all 
 (fg_refine.batch); ``gtsam`` builds each problem's factor graph (fg_refine.graph) and reads them
 from GTSAM's linearisation and error. Everything else (stopping, line search, keep-best,
 covariance, the inflation of range variances by reported covariances, covariance intersection) is
-written here once; tests hold the two engines equal to 1e-8 m.
+written here once; tests hold the two engines equal to 1e-8 m. ``compiled`` (fg_refine.compiled)
+is the one exception, for speed on single problems: the loop of :func:`gauss_newton` and the
+``batch`` arithmetic in machine code, held to the same bits by tests/test_compiled.py.
 """
 
 from __future__ import annotations
@@ -39,8 +41,11 @@ __all__ = ["ENGINES", "BatchProblems", "BatchResult", "pack", "refine_problems",
 #: neighbours' dependent parts; this keeps their variance finite instead of infinite).
 MIN_SPLIT = 1e-12
 
-#: The engines of the driver: numpy over all problems, or one GTSAM graph per problem.
-ENGINES = ("batch", "gtsam")
+#: The engines of the driver: ``compiled`` (fg_refine.compiled: the driver and the numpy
+#: engine's arithmetic in machine code, one problem at a time), ``batch`` (numpy over all problems
+#: at once: the reference the compiled engine is held to) and ``gtsam`` (one GTSAM graph per
+#: problem).
+ENGINES = ("compiled", "batch", "gtsam")
 
 
 @dataclass
@@ -320,13 +325,20 @@ def gauss_newton(lin, p: np.ndarray, config: RefineConfig):
 
 def _linearisation(engine: str, problems: BatchProblems, idx: np.ndarray,
                    config: RefineConfig):
+    """(linearisation, driver) of an engine: the compiled engine runs the driver in machine code
+    on the numpy engine's arrays."""
     if engine == "batch":
         from .batch import ArrayLinearisation
 
-        return ArrayLinearisation(problems, idx, config)
+        return ArrayLinearisation(problems, idx, config), gauss_newton
+    if engine == "compiled":
+        from .compiled import CompiledLinearisation
+        from .compiled import gauss_newton as compiled_gauss_newton
+
+        return CompiledLinearisation(problems, idx, config), compiled_gauss_newton
     from .graph import GraphLinearisation  # GTSAM loads on first use: batch workers start faster
 
-    return GraphLinearisation(problems.rows(idx), config)
+    return GraphLinearisation(problems.rows(idx), config), gauss_newton
 
 
 def _solve(problems: BatchProblems, config: RefineConfig, engine: str,
@@ -344,8 +356,8 @@ def _solve(problems: BatchProblems, config: RefineConfig, engine: str,
     idx = np.arange(b) if config.covariance_rule == "damped" else \
         np.flatnonzero(used.any(axis=1))
     if idx.size:
-        lin = _linearisation(engine, pb, idx, config)
-        final, cov, iters, conv = gauss_newton(lin, position[idx].copy(), config)
+        lin, driver = _linearisation(engine, pb, idx, config)
+        final, cov, iters, conv = driver(lin, position[idx].copy(), config)
         position[idx], covariance[idx] = final, cov
         iterations[idx], converged[idx] = iters, conv
         if with_cost:

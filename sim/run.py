@@ -5,8 +5,10 @@ Per epoch t the world (sim.epoch.SimWorld) gives plain arrays: truth, fixes and 
 each honest UAV heard; the messages become each receiver's candidate row
 (``fg_refine.Candidates``); one ``fg_refine.SwarmNodes`` over every UAV of every run refines
 (malicious UAVs run no node: their refined columns are NaN); a column writer fills the tidy
-arrays. The two backends are the node's two solver engines and give the same tables: ``batch``
-(numpy, all UAVs at once) and ``gtsam`` (one GTSAM graph per UAV and epoch).
+arrays. The backends are the node's solver engines and give the same tables: ``batch`` (the
+default: numpy, all UAVs at once), ``compiled`` (the same driver in machine code,
+fg_refine.compiled: the same bits; no faster inside a simulation, docs/benchmarks.md) and
+``gtsam`` (one GTSAM graph per UAV and epoch).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ __all__ = ["run", "run_many_lockstep", "run_many_arrays", "frame_of", "COLUMNS",
            "node_config", "footprint", "check_footprint", "check_backend", "platform_accel_sigma"]
 
 #: Estimator backends of the run loop.
-BACKENDS = ("gtsam", "batch")
+BACKENDS = ("batch", "compiled", "gtsam")
 
 #: The tidy columns of a run: metres, m^2, seconds; NaN where a value does not exist.
 COLUMNS = {
@@ -133,7 +135,7 @@ def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario)
 #: Measured cost of one UAV-epoch (docs/benchmarks.md, 2 cores): seconds by engine (the node's
 #: two, and the centralized presets' smoother), and bytes of the tidy arrays plus the epoch's
 #: working arrays per candidate message.
-SECONDS_PER_UAV_EPOCH = {"batch": 1e-5, "gtsam": 5e-4, "centralized": 2.5e-3}
+SECONDS_PER_UAV_EPOCH = {"compiled": 1e-5, "batch": 1e-5, "gtsam": 5e-4, "centralized": 2.5e-3}
 BYTES_PER_UAV_EPOCH = 8 * len(COLUMNS)
 BYTES_PER_MESSAGE = 1200
 
