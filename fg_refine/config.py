@@ -18,8 +18,8 @@ from . import _validation as v
 from .errors import FgRefineError
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
-           "FLAG_RULES", "WEIGHT_RULES", "FUSIONS", "FIX_CORRELATIONS", "BROADCASTS",
-           "MOTION_MODELS", "RefineConfig", "TrustConfig",
+           "FLAG_RULES", "WEIGHT_RULES", "TRUST_REFERENCES", "FUSIONS", "FIX_CORRELATIONS",
+           "BROADCASTS", "MOTION_MODELS", "RefineConfig", "TrustConfig",
            "NodeConfig", "IntegrityConfig", "Static", "RandomWalk", "ConstantVelocity",
            "MotionModel", "CentralizedConfig", "KINEMATIC_SIGMA_M"]
 
@@ -78,6 +78,12 @@ FLAG_RULES = ("score", "nis")
 
 #: How trust turns into a range factor's weight omega (TrustConfig.weight_rule).
 WEIGHT_RULES = ("quality_score", "gate")
+
+#: What Algorithm 3 checks each range against (TrustConfig.reference): ``fix`` (published: the
+#: fix as reported when there is one and it is not suspect, else the prior) or ``prior`` (the
+#: prior of Algorithm 2 always: the fix fused with the motion model's prediction, with its
+#: covariance, i.e. the best estimate the node has before the ranges).
+TRUST_REFERENCES = ("fix", "prior")
 
 
 class _Validated:
@@ -233,6 +239,9 @@ class TrustConfig(_Validated):
     weight_rule : ``quality_score`` (published): omega = q sbar, 0 while flagged. ``gate``:
         omega = 1, 0 while flagged: trust only decides whether a range enters, and how much it
         says is left to its variance.
+    reference : p_ref, the position each range is checked against, and its covariance:
+        ``fix`` (published) or ``prior`` (see TRUST_REFERENCES). With a static motion model the
+        two are the same whenever there is a fix.
     """
 
     enabled: bool = True
@@ -247,9 +256,11 @@ class TrustConfig(_Validated):
     mean_limit: float = 0.8
     mean_floor_m: float = 2.0
     weight_rule: str = "gate"
+    reference: str = "prior"
 
     def __post_init__(self) -> None:
         v.boolean("TrustConfig.enabled", self.enabled)
+        v.choice("TrustConfig.reference", self.reference, TRUST_REFERENCES)
         v.choice("TrustConfig.weight_rule", self.weight_rule, WEIGHT_RULES)
         v.choice("TrustConfig.residual_scale", self.residual_scale, RESIDUAL_SCALES)
         v.choice("TrustConfig.flag_rule", self.flag_rule, FLAG_RULES)
@@ -289,9 +300,9 @@ class TrustConfig(_Validated):
     @classmethod
     def paper(cls) -> TrustConfig:
         """lambda = 2, eta = 0.8, s_min = 0.2, sbar starting at 0.8, residuals in sigma_d, flag
-        while sbar < s_min, omega = q sbar."""
+        while sbar < s_min, omega = q sbar, checked against the fix."""
         return cls(enabled=True, lam=2.0, eta=0.8, s_min=0.2, initial=0.8, residual_scale="range",
-                   flag_rule="score", weight_rule="quality_score")
+                   flag_rule="score", weight_rule="quality_score", reference="fix")
 
     @classmethod
     def disabled(cls, weight_rule: str = "quality_score") -> TrustConfig:

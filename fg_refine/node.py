@@ -18,10 +18,10 @@ One epoch, per UAV:
    well-spread neighbours, its covariance times MULTILATERATION_INFLATION.
 2. Selection (fg_refine.links): drop messages older than Delta_max and links below the minimum
    quality, keep the top n by quality q_ij. A reported covariance is grown by the message's age.
-3. Trust (Algorithm 3, fg_refine.trust) against p_ref = the fix as reported if there is one
-   (and it is not suspect), else the prior of step 1: omega_ij and F_i(t). With
-   ``select_unflagged`` steps 2 and 3 swap: trust checks every fresh message, then the top n
-   go to unflagged neighbours first.
+3. Trust (Algorithm 3, fg_refine.trust) against p_ref = the prior of step 1 (TrustConfig
+   reference ``prior``) or, as published, the fix as reported if there is one (and it is not
+   suspect), else that prior: omega_ij and F_i(t). With ``select_unflagged`` steps 2 and 3
+   swap: trust checks every fresh message, then the top n go to unflagged neighbours first.
 4. Refinement (Algorithm 1, fg_refine.solver) of the UAVs that kept a neighbour, by the
    ``batch`` (numpy), ``compiled`` (the same driver in machine code) or ``gtsam`` engine; the
    others keep their prior (or, by the published rule, the raw fix or the previous state).
@@ -544,9 +544,9 @@ class SwarmNodes:
         if stateless.size:
             self._multilaterate(stateless, cand, now, prior_pos, prior_cov, mode, state6)
         has_nb = sel.valid.any(axis=1)
-        # Trust against the fix as reported (not Algorithm 2's inflation, which is a choice to
-        # distrust it in the refinement), else the prior of this epoch.
-        believed = fix_available & ~self.fix_suspect
+        # Trust against the fix as reported (reference "fix": not Algorithm 2's inflation, which
+        # is a choice to distrust it in the refinement), else the prior of this epoch.
+        believed = fix_available & ~self.fix_suspect & (cfg.trust.reference == "fix")
         ref = np.where(believed[:, None], fix_position, prior_pos)
         ref_cov = np.where(believed[:, None, None], fix_covariance, prior_cov)
         rows = np.arange(has_nb.size)[:, None]

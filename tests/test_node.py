@@ -67,6 +67,36 @@ def test_trust_reference_is_previous_state_when_fix_missing():
     assert step.weights[1] == pytest.approx(0.8 * (0.8 * 0.8 + 0.2 * 1.0))
 
 
+@pytest.mark.parametrize("reference", ["fix", "prior"])
+def test_trust_reference_fix_or_prior(reference):
+    """A fix 30 m off a settled state (ten epochs of fixes at the truth; integrity test off, so
+    the node believes it): checked against the fix, an honest neighbour 5 m away looks 20 m
+    wrong and is flagged at once (eps ~ 10, nbar = 0.9 + 0.1 eps^2 > 2.5); checked against the
+    prior (the fix fused with the prediction: half way, 15 m off, with a smaller covariance) it
+    looks 5 m wrong, eps^2 ~ 12, nbar ~ 2.1, and keeps weight 1."""
+    truth = np.array([10.0, 10.0, 10.0])
+    cfg = fr.NodeConfig(trust=fr.TrustConfig(reference=reference),
+                        integrity=fr.IntegrityConfig.disabled())
+    node = fr.UavNode(cfg, initial=fr.Prior(truth, COV))
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        node.step(fr.Prior(truth + rng.normal(0, [2.0, 2.0, 3.0]), COV), [])
+    step = node.step(fr.Prior(truth + [30.0, 0, 0], COV), [honest(truth, 1, truth + [5.0, 0, 0])])
+    assert np.linalg.norm(step.prior.position - truth) < 20.0  # the state holds the prior back
+    if reference == "fix":
+        assert 1 in step.flagged and step.weights[1] == 0.0
+    else:
+        assert 1 not in step.flagged and step.weights[1] == 1.0
+
+
+def test_trust_reference_is_checked():
+    with pytest.raises(fr.FgRefineError, match="reference"):
+        fr.TrustConfig(reference="truth")
+    with pytest.raises(fr.FgRefineError, match="reference"):
+        fr.TrustConfig(enabled=False, reference="fix")  # nothing is checked: refused as inert
+    assert fr.TrustConfig.paper().reference == "fix" and fr.TrustConfig().reference == "prior"
+
+
 @pytest.mark.parametrize("flag_rule", ["score", "nis"])
 def test_spoofer_is_flagged_and_excluded_and_trust_beats_no_trust(flag_rule):
     rng = np.random.default_rng(5)
