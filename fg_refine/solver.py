@@ -332,8 +332,12 @@ def _linearisation(engine: str, problems: BatchProblems, idx: np.ndarray,
 
         return ArrayLinearisation(problems, idx, config), gauss_newton
     if engine == "compiled":
-        from .compiled import CompiledLinearisation
-        from .compiled import gauss_newton as compiled_gauss_newton
+        try:
+            from .compiled import CompiledLinearisation
+            from .compiled import gauss_newton as compiled_gauss_newton
+        except ImportError as exc:  # numba is a dependency; a broken install says so here
+            raise FgRefineError(f"engine 'compiled' needs numba ({exc}); pip install numba, or "
+                                "use engine 'batch' (the same results in numpy)") from None
 
         return CompiledLinearisation(problems, idx, config), compiled_gauss_newton
     from .graph import GraphLinearisation  # GTSAM loads on first use: batch workers start faster

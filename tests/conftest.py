@@ -46,3 +46,15 @@ def random_problem(rng: np.random.Generator, n_nb: int | None = None, kind: str 
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261214)
+
+
+def degenerate_problems(weak_variance_m2: float):
+    """(prior, neighbours) pairs that reach the solver's edge cases: a neighbour on the prior
+    mean, collinear neighbours under a prior of ``weak_variance_m2`` per axis, no neighbour."""
+    prior = fr.Prior([5.0, 5.0, 5.0], np.eye(3))
+    coincident = [fr.Neighbour(0, [5.0, 5.0, 5.0], 2.0, 0.5),
+                  fr.Neighbour(1, [9.0, 5, 5], 4.5, 0.5)]
+    weak = fr.Prior([10.0, 10.0, 10.0], weak_variance_m2 * np.eye(3))
+    collinear = [fr.Neighbour(k, [10.0 + 3 * k, 10.0, 10.0], 3.0 * k + 0.1, 0.3)
+                 for k in range(1, 5)]
+    return [(prior, coincident), (weak, collinear), (prior, [])]

@@ -15,7 +15,7 @@ import sim
 from fg_refine.batch import refine_batch
 from fg_refine.node import MODE_CODES, Candidates, SwarmNodes
 from fg_refine.solver import pack, refine_problems
-from tests.conftest import random_problem
+from tests.conftest import degenerate_problems, random_problem
 
 KINDS = ("typical", "weak", "strong", "far", "zero")
 CONFIGS = {
@@ -82,14 +82,9 @@ def test_batch_degenerate_problems_match_the_gtsam_engine():
     """A neighbour on the prior mean, a weak prior with collinear neighbours and no neighbour
     at all: the numpy engine gives what the GTSAM engine gives, and the empty problem keeps
     its prior under the marginal rule."""
-    prior = fr.Prior([5.0, 5.0, 5.0], np.eye(3))
-    coincident = [fr.Neighbour(0, [5.0, 5.0, 5.0], 2.0, 0.5),
-                  fr.Neighbour(1, [9.0, 5, 5], 4.5, 0.5)]
-    weak = fr.Prior([10.0, 10.0, 10.0], 1e8 * np.eye(3))
-    collinear = [fr.Neighbour(k, [10.0 + 3 * k, 10.0, 10.0], 3.0 * k + 0.1, 0.3)
-                 for k in range(1, 5)]
+    problems = degenerate_problems(1e8)
+    prior = problems[2][0]
     for config in (fr.RefineConfig(), fr.RefineConfig.paper()):
-        problems = [(prior, coincident), (weak, collinear), (prior, [])]
         out = refine_batch([p for p, _ in problems], [n for _, n in problems], config)
         for (p, nbs), got in zip(problems, out, strict=True):
             ref = fr.refine_uav(p, nbs, config)

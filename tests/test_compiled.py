@@ -15,7 +15,7 @@ import fg_refine as fr
 import sim
 from fg_refine.compiled import _row_sum
 from fg_refine.solver import BatchProblems, pack, refine_problems
-from tests.conftest import random_problem
+from tests.conftest import degenerate_problems, random_problem
 
 
 def _hard_problems(m: int, k: int, seed: int) -> BatchProblems:
@@ -106,16 +106,12 @@ def test_refine_uav_compiled_matches_the_gtsam_graph(name):
 
 
 def test_degenerate_problems_take_the_numpy_fallbacks():
-    """A neighbour on the prior mean, collinear neighbours under a weak prior, no neighbour, and
-    a normal matrix that is not positive definite: the same answer as the numpy engine."""
-    prior = fr.Prior([5.0, 5.0, 5.0], np.eye(3))
-    coincident = [fr.Neighbour(0, [5.0, 5.0, 5.0], 2.0, 0.5),
-                  fr.Neighbour(1, [9.0, 5, 5], 4.5, 0.5)]
-    weak = fr.Prior([10.0, 10.0, 10.0], 1e16 * np.eye(3))
-    collinear = [fr.Neighbour(k, [10.0 + 3 * k, 10.0, 10.0], 3.0 * k + 0.1, 0.3)
-                 for k in range(1, 5)]
-    for config in (fr.RefineConfig(), fr.RefineConfig.paper()):
-        pb = pack([prior, weak, prior], [coincident, collinear, []])
+    """A neighbour on the prior mean, collinear neighbours under a prior of 1e8 and of 1e16 m^2
+    (numerically singular: the inverse's fallbacks), no neighbour: the numpy engine's bits."""
+    for config, weak in itertools.product((fr.RefineConfig(), fr.RefineConfig.paper()),
+                                          (1e8, 1e16)):
+        pairs = degenerate_problems(weak)
+        pb = pack([p for p, _ in pairs], [n for _, n in pairs])
         ref, got = refine_problems(pb, config, "batch"), refine_problems(pb, config, "compiled")
         np.testing.assert_array_equal(got.position, ref.position)
         np.testing.assert_array_equal(got.covariance, ref.covariance)
