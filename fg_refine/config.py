@@ -245,18 +245,21 @@ class TrustConfig(_Validated):
     """
 
     enabled: bool = True
+    # the bounded score sbar
     lam: float = 1.0
     eta: float = 0.6
     s_min: float = 0.2
     initial: float = 0.5
+    # what a residual is measured against and in
+    reference: str = "prior"
     residual_scale: str = "full"
+    # the nis flag rule
     flag_rule: str = "nis"
     nis_eta: float = 0.9
     nis_limit: float = 2.5
     mean_limit: float = 0.8
     mean_floor_m: float = 2.0
     weight_rule: str = "gate"
-    reference: str = "prior"
 
     def __post_init__(self) -> None:
         v.boolean("TrustConfig.enabled", self.enabled)
