@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
-from . import bench_centralized, bench_fixerror, bench_integrity, bench_refine, bench_sweeps
+from . import (
+    bench_centralized,
+    bench_compiled,
+    bench_fixerror,
+    bench_integrity,
+    bench_refine,
+    bench_sweeps,
+)
 
 
 def main() -> int:
     bench_refine.main([])
+    print()
+    bench_compiled.main([])
     print()
     bench_integrity.main([])
     print()
