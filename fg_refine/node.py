@@ -642,8 +642,8 @@ class UavNode:
     ----------
     config : :class:`NodeConfig`; None takes the default, ``NodeConfig.paper()`` the published one.
     initial : the state before the first epoch (stands in for a missing first fix).
-    engine : ``gtsam`` (the per-UAV factor graph), ``compiled`` (fg_refine.compiled: about 10x
-        faster a call) or ``batch`` (the numpy engine).
+    engine : ``gtsam`` (the per-UAV factor graph), ``compiled`` (fg_refine.compiled: 5-7x
+        faster a solve) or ``batch`` (the numpy engine).
     """
 
     def __init__(self, config: NodeConfig | None = None,

@@ -31,7 +31,7 @@ def refine_uav(
     neighbours : the neighbours with their trust-weighted ``weight`` omega; weight 0 adds no factor.
     config : :class:`RefineConfig`; None takes the default.
     engine : ``gtsam`` (the default: the graph above, linearised by GTSAM), ``compiled`` (the
-        same driver in machine code on the numpy engine's arithmetic: about 10x faster a call,
+        same driver in machine code on the numpy engine's arithmetic: 5-7x faster a call,
         equal to the GTSAM path to 1e-8 m; fg_refine.compiled) or ``batch`` (numpy).
 
     Returns
