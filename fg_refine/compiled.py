@@ -29,6 +29,7 @@ from numba import njit
 
 from .batch import ArrayLinearisation
 from .config import COST_RTOL, MAX_HALVINGS, RefineConfig
+from .solver import inverse3
 
 __all__ = ["CompiledLinearisation", "gauss_newton", "KERNEL_CODES"]
 
@@ -161,13 +162,13 @@ def _step(h, g, damping, delta):
 
 @njit(cache=True)
 def _solve_one(p, info, prior, nb, ranges, s, active, code, c, near_sq, damping, line_search,
-               keep_best, max_iterations, tol_sq, marginal, h_out):
+               keep_best, max_iterations, tol_sq, marginal, h_out, scratch):
     """solver.gauss_newton's loop for one problem from p (updated in place to the answer);
-    h_out gets the normal matrix the covariance rule inverts. Returns (iterations, converged)."""
+    h_out gets the normal matrix the covariance rule inverts; ``scratch`` the work arrays,
+    allocated once for all problems by :func:`_solve_all`. Returns (iterations, converged)."""
     n = ranges.shape[0]
-    terms, losses = np.empty((9, n)), np.empty(n)
-    h, g, delta, new_p = np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3)
-    best_p = p.copy()
+    terms, losses, h, g, delta, new_p, best_p = scratch
+    best_p[:] = p
     cost = _cost(p, info, prior, nb, ranges, s, active, n, code, c, losses) \
         if (keep_best or line_search) else np.inf
     best_cost, have_h, conv, iters = cost, False, False, 0
@@ -221,10 +222,13 @@ def _solve_all(p, info, prior, nb, ranges, s, active, code, c, near_sq, damping,
     h_out = np.empty((m, 3, 3))
     iters = np.zeros(m, dtype=np.int64)
     conv = np.zeros(m, dtype=np.bool_)
+    scratch = (np.empty((9, ranges.shape[1])), np.empty(ranges.shape[1]), np.empty((3, 3)),
+               np.empty(3), np.empty(3), np.empty(3), np.empty(3))
     for b in range(m):
         iters[b], conv[b] = _solve_one(
             p[b], info[b], prior[b], nb[b], ranges[b], s[b], active[b], code, c, near_sq,
-            damping, line_search, keep_best, max_iterations, tol_sq, marginal, h_out[b])
+            damping, line_search, keep_best, max_iterations, tol_sq, marginal, h_out[b],
+            scratch)
     return h_out, iters, conv
 
 
@@ -258,8 +262,6 @@ class CompiledLinearisation(ArrayLinearisation):
 def gauss_newton(lin: CompiledLinearisation, p: np.ndarray, config: RefineConfig):
     """``solver.gauss_newton`` compiled: the same contract, (position, covariance, iterations,
     converged) of every problem of ``lin`` from points p (m, 3)."""
-    from .solver import inverse3
-
     p = np.ascontiguousarray(p, dtype=float)
     marginal = config.covariance_rule == "marginal"
     h, iters, conv = _solve_all(
