@@ -17,13 +17,21 @@ the motion model's sigma_a). Whitened by the reported covariance, q_t = D_t^T Si
 g chi-square with 3 degrees of freedom plus the motion's share, sigma_a^2 dt^4 tr(Sigma^-1). The
 estimate is robust (a jump or an outlier fix spoils two samples, not the estimate):
 
-    g^ = median_t(q_t - sigma_a^2 dt^4 tr(Sigma_t^-1)) / m_3 * (1 + z s / sqrt(n)),
+    g^ = median_t(q_t - sigma_a^2 dt^4 tr(Sigma_t^-1)) / c_n,
 
-with m_3 the median of chi2_3, n the samples, s = 1 / (2 f(m_3) m_3) the relative standard
-error of a median of chi2_3 samples times sqrt(n) (f the chi2_3 density) and z = 1.645: g at its
-one-sided 95 % upper limit, so that rho^ is a lower limit and white fixes are found white (a
+c_n the one-sided 5 % quantile of the median of n chi2_3 samples (n the samples kept), so that
+g^ is g's 95 % upper confidence limit and rho^ a lower limit: white fixes are found white (a
 correlation is used as far as the samples show it, no further: with rho^ = 0.3 on white fixes
-the filter would count their differences as more exact than they are), and
+the filter would count their differences as more exact than they are). c_n comes from order
+statistics: the k-th smallest of n samples lies below c with probability P(Bin(n, F(c)) >= k), F
+the chi2_3 CDF; for odd n the median is the sample k = (n + 1) / 2 and c_n is exact, for even n
+it is the mean of samples n / 2 and n / 2 + 1 and c_n the mean of their quantiles, which errs
+towards white (3-5 % of medians below it instead of 5 %; tests/test_fixerror.py). The normal
+approximation of the median's standard error (s = 1 / (2 f(m_3) m_3) relative, times sqrt(n), f
+the chi2_3 density, m_3 its median, z = 1.645), g^ = median / m_3 (1 + z s / sqrt(n)), holds
+only for many samples: at n = 32 it divides by 1.78 where c_32 = 1.68, and with one sample by
+0.83 where c_1 = 0.352, calling 16 % of white receivers correlated instead of 5 %.
+Then
 
     rho^ = 2 - sqrt(1 + max(g^, g_0) / 2)   (the root of g(rho) = g^ in [0, 1]),
 
@@ -34,7 +42,8 @@ difference would be an exact measurement of the motion) would be the most overco
 
 Samples are kept only for three consecutive fixes of one accuracy regime (a receiver that starts
 another error, fg_refine.node.REGIME_CHANGE, is not differenced across it), the last MEMORY of
-them per UAV. Before the first sample rho^ = 0: the receiver's report is taken as it is given.
+them per UAV. Before the first sample rho^ = 0 and the row is not ``sampled``: the filter does
+not use rho^ there but lets the error walk as far as any rho allows (fg_refine.motion).
 A slow drift of the fix (a spoofer's) has no second difference and does not move rho^.
 """
 
@@ -44,24 +53,48 @@ import math
 
 import numpy as np
 
-__all__ = ["FixCorrelation", "CHI2_3_MEDIAN", "MEDIAN_SE", "CONFIDENCE_Z", "MEMORY",
-           "rho_from_g"]
+from .integrity import chi2_quantile
+
+__all__ = ["FixCorrelation", "CHI2_3_MEDIAN", "CONFIDENCE", "MEMORY",
+           "MEDIAN_LOWER_QUANTILE", "median_lower_quantile", "rho_from_g"]
 
 #: The median of a chi-square variable with 3 degrees of freedom (regularised gamma P(3/2, x/2)
 #: = 1/2; tests/test_fixerror.py checks it against fg_refine.integrity's chi-square CDF).
 CHI2_3_MEDIAN = 2.365973884375338
-#: The standard error of the median of n chi2_3 samples relative to that median, times sqrt(n):
-#: 1 / (2 f(m_3) m_3), f(x) = sqrt(x) exp(-x / 2) / sqrt(2 pi) the chi2_3 density (the
-#: asymptotic variance of a sample median is 1 / (4 n f(m)^2)); 1.1241.
-MEDIAN_SE = 1.0 / (2.0 * math.sqrt(CHI2_3_MEDIAN / (2.0 * math.pi))
-                   * math.exp(-CHI2_3_MEDIAN / 2.0) * CHI2_3_MEDIAN)
-#: One-sided 95 % normal quantile: g^ is taken at its upper confidence limit, so that white
-#: fixes are found white (a correlation is used only as far as the samples show it).
-CONFIDENCE_Z = 1.6449
+#: One-sided: g^ is g's 95 % upper confidence limit (rho^ a lower one), so that white fixes are
+#: found white (a correlation is used only as far as the samples show it).
+CONFIDENCE = 0.05
 #: The samples of q_t each UAV keeps (a memory bound: a receiver whose error changes character
 #: is followed within this many epochs; the median of 32 three-dof samples is within about
 #: 20 % of g).
 MEMORY = 32
+
+
+def _order_statistic_quantile(n: int, k: int, alpha: float) -> float:
+    """The ``alpha`` quantile of the k-th smallest of n chi2_3 samples: F^-1(u) with u the root
+    of P(Bin(n, u) >= k) = alpha (bisection; F the chi2_3 CDF)."""
+
+    def tail(u: float) -> float:
+        return sum(math.comb(n, j) * u**j * (1.0 - u) ** (n - j) for j in range(k, n + 1))
+
+    lo, hi = 0.0, 1.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if tail(mid) < alpha else (lo, mid)
+    return chi2_quantile(0.5 * (lo + hi), 3)
+
+
+def median_lower_quantile(n: int, alpha: float = CONFIDENCE) -> float:
+    """c_n: the ``alpha`` quantile of the median of n chi2_3 samples (the module docstring):
+    the middle order statistic's for odd n, the mean of the two middle ones' for even n."""
+    if n % 2:
+        return _order_statistic_quantile(n, (n + 1) // 2, alpha)
+    return 0.5 * (_order_statistic_quantile(n, n // 2, alpha)
+                  + _order_statistic_quantile(n, n // 2 + 1, alpha))
+
+
+#: c_n for n = 1 .. MEMORY samples (index n - 1), at CONFIDENCE.
+MEDIAN_LOWER_QUANTILE = np.array([median_lower_quantile(n) for n in range(1, MEMORY + 1)])
 
 
 def rho_from_g(g: np.ndarray) -> np.ndarray:
@@ -107,13 +140,18 @@ class FixCorrelation:
             self._motion[rows, self._count[rows] % MEMORY] = motion
             self._count[rows] += 1
             self._dt[rows] = dt_s
-            g = np.nanmedian(self._samples[rows], axis=1) / CHI2_3_MEDIAN
             n = np.minimum(self._count[rows], MEMORY)
-            g = g * (1.0 + CONFIDENCE_Z * MEDIAN_SE / np.sqrt(n))
+            g = np.nanmedian(self._samples[rows], axis=1) / MEDIAN_LOWER_QUANTILE[n - 1]
             floor = np.nanmedian(self._motion[rows], axis=1) / 3.0
             self.rho1[rows] = rho_from_g(np.maximum(g, floor))
         self._last[1] = np.where(avail[:, None], self._last[0], np.nan)
         self._last[0] = np.where(avail[:, None], z, np.nan)
+
+    @property
+    def sampled(self) -> np.ndarray:
+        """(B,) rows with at least one sample: rho^ is an estimate there, and unknown (anything
+        in [0, 1]) elsewhere; the filter then walks the error (fg_refine.motion, "unknown")."""
+        return self._count > 0
 
     def rho(self, dt_s: float) -> np.ndarray:
         """rho^ (B,) for an epoch of ``dt_s`` seconds: the estimate's time constant

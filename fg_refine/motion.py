@@ -44,7 +44,14 @@ correlation rho (estimated online, fg_refine.fixerror):
                is suspect b is the spoofer's offset and R = (1 - rho^2) Sigma the part of the
                receiver's error that is new each epoch;
     new error  when the receiver starts a new accuracy regime (its first fix, a re-acquisition),
-               b restarts at 0 with P_bb = Sigma, uncorrelated with (p, v).
+               b restarts at 0 with P_bb = Sigma, uncorrelated with (p, v);
+    unknown    before the first sample of rho (a regime's second fix), rho may be anything in
+               [0, 1]: b walks, rho = 1 with Q_bb = 2 Sigma, the largest change any rho gives
+               (Var(b_t - b_{t-1}) = 2 (1 - rho) Sigma). A fix then adds no level to the first
+               one's and its increment counts at white noise's variance: for fix weights a on
+               z_{t-1} and c >= 0 on z_t with a + c >= 0 the claimed variance exceeds the true
+               one by 2 c (a (1 - rho) + c) Sigma >= 0 whatever rho is (counting the two as
+               independent, rho = 0, would be overconfident by the shared error).
 
 With rho = 0 this is the white filter exactly (b is redrawn every epoch and z = p + b is a fix of
 covariance Sigma); with rho near 1 consecutive fixes share their error and count as one.
@@ -93,12 +100,15 @@ class FixError:
     rows whose receiver starts a new error now, ``noise`` (B, 3, 3) m^2 or None: the fix's own
     measurement noise beside b (0 when b is its whole error; while the fix is suspect b is a
     spoofer's offset that does not fade, rho = 1, and the receiver's error of each epoch that
-    the offset cannot carry is this noise, (1 - rho^2) Sigma with rho the estimated one)."""
+    the offset cannot carry is this noise, (1 - rho^2) Sigma with rho the estimated one);
+    ``unknown`` (B,) or None: rows whose rho is not estimated yet, whose b walks by 2 Sigma
+    (rho must be 1 there; the module docstring)."""
 
     rho: np.ndarray
     sigma: np.ndarray
     restart: np.ndarray
     noise: np.ndarray | None = None
+    unknown: np.ndarray | None = None
 
 
 def _restart_fix_error(x, p6, rows, sigma) -> None:
@@ -132,6 +142,9 @@ def predict(x, p6, dt_s: float, accel_sigma_mps2: float, bias_accel=None, fix_er
         p_new[..., _B, :] *= rho[..., None, None]
         p_new[..., :, _B] *= rho[..., None, None]
         p_new[..., _B, _B] += (1.0 - rho**2)[..., None, None] * fix_error.sigma
+        if fix_error.unknown is not None:
+            walk = np.asarray(fix_error.unknown, dtype=float)[..., None, None]
+            p_new[..., _B, _B] += 2.0 * walk * fix_error.sigma
     if bias_accel is not None:
         step = np.asarray(bias_accel, dtype=float) * dt_s**2
         p_new[..., _B, _B] += step[..., None, None] ** 2 * np.eye(3)

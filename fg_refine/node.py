@@ -248,7 +248,8 @@ class SwarmNodes:
     def _fix_error(self, fix_available, fix_cov, dt_s, new_regime):
         """This epoch's fix-error process (motion.FixError) with the estimated correlation (1,
         no fading, where the fix is suspect, and the receiver's new error of each epoch then a
-        noise of the fix), or None without an estimated fix error."""
+        noise of the fix; a walk where no sample has estimated it yet), or None without an
+        estimated fix error."""
         if self.fix_correlation is None:
             return None
         dt = self.config.motion.default_dt_s if dt_s is None else dt_s
@@ -256,8 +257,9 @@ class SwarmNodes:
         sigma = np.where(fix_available[:, None, None], fix_cov, self._fix_sigma)
         noise = np.where(self.fix_suspect[:, None, None],
                          (1.0 - estimated**2)[:, None, None] * sigma, 0.0)
-        return motion.FixError(np.where(self.fix_suspect, 1.0, estimated), sigma, new_regime,
-                               noise)
+        unknown = ~self.fix_correlation.sampled & ~self.fix_suspect
+        return motion.FixError(np.where(self.fix_suspect | unknown, 1.0, estimated), sigma,
+                               new_regime, noise, unknown)
 
     def bootstrap(self, fix_available, fix_position, fix_covariance, fix_low_confidence,
                   dt_s: float | None = None, velocity=None, velocity_cov=None,
@@ -459,17 +461,12 @@ class SwarmNodes:
                                                    covariance, noise)
         self.motion6 = (x, p)
 
-    def _remember_fix(self, fix_available, fix_position, fix_covariance, fix_cov, dt,
-                      new_regime) -> None:
+    def _remember_fix(self, fix_available, fix_covariance, fix_cov) -> None:
         """After the prior: each row's last fix variance (of the reported covariance) and
-        covariance (``fix_cov``, after the inflation), and the fix-error correlation's new
-        sample (fg_refine.fixerror)."""
+        covariance (``fix_cov``, after the inflation)."""
         trace = np.trace(np.asarray(fix_covariance, dtype=float), axis1=1, axis2=2)
         self._fix_trace = np.where(fix_available, trace, self._fix_trace)
         self._fix_sigma = np.where(fix_available[:, None, None], fix_cov, self._fix_sigma)
-        if self.fix_correlation is not None:
-            self.fix_correlation.observe(fix_available, fix_position, fix_cov, new_regime,
-                                         self.config.motion.default_dt_s if dt is None else dt)
 
     def _forget_rows(self, rows: np.ndarray) -> None:
         """Trust's memory of every neighbour of ``rows`` (flags raised against a lying fix
@@ -536,10 +533,13 @@ class SwarmNodes:
                 fix_available = fix_available & ~self.fix_suspect
                 bias_accel = None
         mode, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
+        if self.fix_correlation is not None:  # this fix's own sample counts for its rho
+            self.fix_correlation.observe(fix_available, fix_position, fix_cov, new_regime,
+                                         self.config.motion.default_dt_s if dt is None else dt)
         prior_pos, prior_cov, state6 = self._prior(fix_available, fix_position, fix_cov,
                                                    new_regime, dt, velocity, velocity_cov,
                                                    bias_accel)
-        self._remember_fix(fix_available, fix_position, fix_covariance, fix_cov, dt, new_regime)
+        self._remember_fix(fix_available, fix_covariance, fix_cov)
         stateless = np.flatnonzero(~fix_available & ~self.has_state)
         if stateless.size:
             self._multilaterate(stateless, cand, now, prior_pos, prior_cov, mode, state6)

@@ -10,7 +10,12 @@ from hypothesis import strategies as st
 
 import fg_refine as fr
 from fg_refine import motion
-from fg_refine.fixerror import CHI2_3_MEDIAN, MEDIAN_SE, FixCorrelation, rho_from_g
+from fg_refine.fixerror import (
+    CHI2_3_MEDIAN,
+    MEDIAN_LOWER_QUANTILE,
+    FixCorrelation,
+    rho_from_g,
+)
 from fg_refine.integrity import chi2_cdf
 
 FAST = settings(max_examples=40, deadline=None)
@@ -42,12 +47,29 @@ def test_the_chi_square_median_is_the_median():
     assert chi2_cdf(CHI2_3_MEDIAN, 3) == pytest.approx(0.5, abs=1e-12)
 
 
-def test_the_median_standard_error_by_simulation():
-    """The relative standard error of the median of n chi2_3 samples is MEDIAN_SE / sqrt(n)
-    (asymptotically): 20,000 medians of 200 samples agree within 3 %."""
-    rng = np.random.default_rng(1)
-    medians = np.median(rng.chisquare(3, (20_000, 200)), axis=1)
-    assert np.std(medians) / CHI2_3_MEDIAN * np.sqrt(200) == pytest.approx(MEDIAN_SE, rel=0.03)
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 7, 16, 31, 32])
+def test_the_median_quantile_covers_its_share_of_medians(n):
+    """c_n by order statistics: 200,000 medians of n chi2_3 draws fall below it 5 % of the
+    time for odd n (exact, within the simulation's +-0.3 %) and 3-5 % for even n (the mean of
+    the two middle samples' quantiles errs towards calling receivers white)."""
+    rng = np.random.default_rng(n)
+    share = np.mean(np.median(rng.chisquare(3, (200_000, n)), axis=1)
+                    <= MEDIAN_LOWER_QUANTILE[n - 1])
+    if n % 2:
+        assert share == pytest.approx(0.05, abs=0.003)
+    else:
+        assert 0.028 <= share <= 0.05
+
+
+def test_one_sample_gives_the_chi_square_tail_and_many_the_normal_limit():
+    """n = 1: c_1 is the 5 % quantile of chi2_3 itself (0.3518); n = 31: within 2 % of the
+    normal approximation m_3 (1 - z s / sqrt(n)) of the median's standard error."""
+    assert MEDIAN_LOWER_QUANTILE[0] == pytest.approx(0.351846, abs=1e-5)
+    assert chi2_cdf(MEDIAN_LOWER_QUANTILE[0], 3) == pytest.approx(0.05, abs=1e-9)
+    density = np.sqrt(CHI2_3_MEDIAN / (2.0 * np.pi)) * np.exp(-CHI2_3_MEDIAN / 2.0)
+    relative_se = 1.0 / (2.0 * density * CHI2_3_MEDIAN)  # of a median of chi2_3, times sqrt(n)
+    normal = CHI2_3_MEDIAN * (1.0 - 1.6449 * relative_se / np.sqrt(31))
+    assert MEDIAN_LOWER_QUANTILE[30] == pytest.approx(normal, rel=0.06)
 
 
 @FAST
@@ -57,20 +79,21 @@ def test_rho_from_g_inverts_the_second_difference_variance(rho):
     assert rho_from_g(g) == pytest.approx(rho, abs=1e-9)
 
 
-@pytest.mark.parametrize(("rho", "below"), [(0.0, 0.0), (0.5, 0.15), (0.9, 0.04), (0.967, 0.015)])
+@pytest.mark.parametrize(("rho", "below"), [(0.0, 0.0), (0.5, 0.2), (0.9, 0.05), (0.967, 0.02)])
 def test_the_estimate_recovers_the_correlation_of_moving_receivers(rho, below):
     """3,000 receivers on platforms that accelerate at 0.3 m/s^2 per axis, errors of lag-one
     correlation rho, 30 epochs: the estimate is a lower confidence limit (g at its one-sided
     95 % upper limit), so most receivers find at most the true rho and the median lies a little
-    below it (measured: 0 / 0.359 / 0.868 / 0.957, 12-18 % above the truth); white errors are
-    found white (median 0, 90th percentile 0.04)."""
+    below it (measured: 0 / 0.324 / 0.860 / 0.954, 8-13 % above the truth, more than the 5 %
+    of the limit alone because the platform's motion share is subtracted as its mean); white
+    errors are found white (median 0, 90th percentile 0)."""
     rng = np.random.default_rng(5)
     b, t, accel = 3000, 30, 0.3
     v = rng.normal(0.0, 1.0, (b, 3)) + np.cumsum(rng.normal(0.0, accel, (t, b, 3)), axis=0)
     truth = np.cumsum(v, axis=0)
     est = _estimate(truth + _gm_errors(rng, rho, t, b), accel).rho(1.0)
     assert rho - below <= np.median(est) <= rho + 1e-12
-    assert np.mean(est > rho) < 0.2
+    assert np.mean(est > rho) < 0.15
     if rho == 0.0:
         assert np.percentile(est, 90) < 0.05
 
@@ -137,6 +160,69 @@ def test_predicting_the_error_state_by_hand():
     assert xn[6] == pytest.approx(0.5)
     np.testing.assert_allclose(pn[6:, 6:], 3.25 * np.eye(3), atol=1e-9)
     assert pn[0, 6] == pytest.approx(0.25)
+
+
+def test_an_unknown_correlation_walks_the_error_by_hand():
+    """Before any sample: rho = 1 with the walk 2 Sigma, P_bb = I -> I + 8 I, b and its
+    cross-covariances kept."""
+    x, p = np.zeros(9), np.eye(9)
+    x[6] = 1.0
+    p[0, 6] = p[6, 0] = 0.5
+    xn, pn = motion.predict(x, p, 1.0, 1e-6, fix_error=motion.FixError(
+        np.array(1.0), 4.0 * np.eye(3), np.array(False), None, np.array(True)))
+    assert xn[6] == 1.0
+    np.testing.assert_allclose(pn[6:, 6:], 9.0 * np.eye(3), atol=1e-9)
+    assert pn[0, 6] == pytest.approx(0.5)
+
+
+def _second_fix_nees(rho_true, unknown, rows=20_000, seed=4):
+    """NEES of the position after two fixes (first of a new regime, then one whose correlation
+    with it is rho_true), from a vague standing start, the second fused as white (rho = 0) or
+    as unknown (the walk)."""
+    rng = np.random.default_rng(seed)
+    e0 = rng.normal(size=(rows, 3)) @ np.linalg.cholesky(SIGMA).T
+    e1 = rho_true * e0 + np.sqrt(1.0 - rho_true**2) * (
+        rng.normal(size=(rows, 3)) @ np.linalg.cholesky(SIGMA).T)
+    x = np.zeros((rows, 9))
+    p = np.zeros((rows, 9, 9))
+    p[:, :3, :3], p[:, 3:6, 3:6] = 400.0 * np.eye(3), 4.0 * np.eye(3)
+    sig = np.broadcast_to(SIGMA, (rows, 3, 3))
+    zero, one = np.zeros(rows, bool), np.ones(rows, bool)
+    fe = motion.FixError(np.ones(rows), sig, one)
+    x, p = motion.predict(x, p, 1.0, 0.1, fix_error=fe)
+    x[:, 6:], p[:, 6:, :], p[:, :, 6:], p[:, 6:, 6:] = 0.0, 0.0, 0.0, SIGMA
+    x, p = motion.update(x, p, e0, np.zeros((rows, 3, 3)), "fix")
+    fe = motion.FixError(np.full(rows, 1.0 if unknown else 0.0), sig, zero, None,
+                         one if unknown else None)
+    x, p = motion.update(*motion.predict(x, p, 1.0, 0.1, fix_error=fe), e1,
+                         np.zeros((rows, 3, 3)), "fix")
+    err = x[:, :3]  # the truth stands at 0 (its 0.1 m/s^2 motion is left out of the draws)
+    return float(np.mean(np.einsum("bi,bij,bj->b", err, np.linalg.inv(p[:, :3, :3]), err)))
+
+
+@pytest.mark.parametrize("rho_true", [0.0, 0.5, 0.9, 1.0])
+def test_the_walk_is_consistent_whatever_the_correlation(rho_true):
+    """The second fix of a regime, with no sample to say how its error relates to the first:
+    the walk's NEES stays below 3 (3 dof) for every true rho, where counting the two as
+    independent is overconfident once they share their error (measured, 20,000 rows, rho 0 /
+    0.5 / 0.9 / 1: walk 1.15 / 1.53 / 1.83 / 1.90, white 2.51 / 3.57 / 4.44 / 4.66; below 3 at
+    rho = 0 because the filter allows for motion the standing truth does not make)."""
+    walk, white = (_second_fix_nees(rho_true, unknown=u) for u in (True, False))
+    assert walk < 2.5 and walk < white
+    if rho_true >= 0.9:
+        assert white > 4.0
+    if rho_true == 0.0:
+        assert white < 3.0
+
+
+def test_no_sample_is_what_sampled_says():
+    fixes = np.zeros((3, 2, 3))
+    est = FixCorrelation(2, 0.1)
+    cov = np.broadcast_to(SIGMA, (2, 3, 3))
+    for k in range(3):
+        assert not est.sampled.any()
+        est.observe(np.array([True, k != 1]), fixes[k], cov, np.zeros(2, bool), 1.0)
+    assert est.sampled.tolist() == [True, False]  # a missing fix breaks the second's chain
 
 
 def _alone(config, errors):
