@@ -30,6 +30,7 @@ One epoch, per UAV:
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -271,10 +272,24 @@ class SwarmNodes:
         with neither fix nor state are NaN (see :meth:`step`)."""
         fix_available = np.asarray(fix_available, dtype=bool)
         mode, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
-        pos, cov, state6 = self._prior(fix_available, fix_position, fix_cov,
-                                       self._new_regime(fix_available, fix_covariance), dt_s,
-                                       velocity, velocity_cov, bias_accel)
+        new_regime = self._new_regime(fix_available, fix_covariance)
+        kept = self.fix_correlation
+        if kept is not None:  # the fix's own sample counts, as in step, on a copy
+            self.fix_correlation = copy.deepcopy(kept)
+            self._observe_fix(fix_available, fix_position, fix_cov, new_regime, dt_s)
+        try:
+            pos, cov, state6 = self._prior(fix_available, fix_position, fix_cov, new_regime,
+                                           dt_s, velocity, velocity_cov, bias_accel)
+        finally:
+            self.fix_correlation = kept
         return pos, cov, mode, state6
+
+    def _observe_fix(self, fix_available, fix_position, fix_cov, new_regime, dt_s) -> None:
+        """This epoch's fixes into the fix-error correlation's estimate (fg_refine.fixerror),
+        before they are fused: a fix's own sample counts for the rho it is fused with."""
+        if self.fix_correlation is not None:
+            dt = self.config.motion.default_dt_s if dt_s is None else dt_s
+            self.fix_correlation.observe(fix_available, fix_position, fix_cov, new_regime, dt)
 
     def _prior(self, fix_available, fix_position, fix_cov, new_regime, dt_s, velocity,
                velocity_cov, bias_accel):
@@ -533,9 +548,7 @@ class SwarmNodes:
                 fix_available = fix_available & ~self.fix_suspect
                 bias_accel = None
         mode, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
-        if self.fix_correlation is not None:  # this fix's own sample counts for its rho
-            self.fix_correlation.observe(fix_available, fix_position, fix_cov, new_regime,
-                                         self.config.motion.default_dt_s if dt is None else dt)
+        self._observe_fix(fix_available, fix_position, fix_cov, new_regime, dt)
         prior_pos, prior_cov, state6 = self._prior(fix_available, fix_position, fix_cov,
                                                    new_regime, dt, velocity, velocity_cov,
                                                    bias_accel)

@@ -262,3 +262,21 @@ def test_fix_correlation_validation():
         fr.ConstantVelocity(fix_correlation="pink")
     with pytest.raises(fr.FgRefineError, match="accel_sigma_mps2"):
         fr.ConstantVelocity(accel_sigma_mps2=-1.0)
+
+
+def test_bootstrap_prior_is_the_prior_the_step_fuses():
+    """A node's bootstrap_prior counts this fix's own sample of the correlation as step does:
+    over correlated fixes, the previewed prior and the one step reports are the same, epoch by
+    epoch, and the preview leaves the node as it was."""
+    rng = np.random.default_rng(21)
+    errors = _gm_errors(rng, 0.95, 8, 1)[:, 0]
+    node = fr.UavNode(fr.NodeConfig(integrity=fr.IntegrityConfig.disabled()),
+                      initial=fr.Prior(np.zeros(3), SIGMA), engine="batch")
+    for t, e in enumerate(errors):
+        fix = fr.Prior(e, SIGMA)
+        preview, _ = node.bootstrap_prior(fix, dt_s=1.0 if t else None)
+        again, _ = node.bootstrap_prior(fix, dt_s=1.0 if t else None)
+        step = node.step(fix, [], now=float(t))
+        np.testing.assert_array_equal(preview.position, again.position)
+        np.testing.assert_allclose(preview.position, step.prior.position, atol=1e-12)
+        np.testing.assert_allclose(preview.covariance, step.prior.covariance, atol=1e-12)
