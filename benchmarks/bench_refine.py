@@ -1,4 +1,6 @@
-"""Per-call time of ``refine_uav`` (GTSAM path and compiled engine) against the published loop.
+"""Per-call time of ``refine_uav`` (GTSAM path and compiled engine) against the published loop,
+of GTSAM's own Gauss-Newton on the same graph, and of the GTSAM calls a driver around GTSAM's
+linearisation makes (building the graph, one linearisation, one error).
 
     python -m benchmarks.bench_refine [--calls 3000] [--repeats 7] [--neighbours 6] [--seed 0]
 
@@ -48,6 +50,50 @@ def published_loop(p_prior, cov, nb_pos, ranges, sigmas, weights):
     return p, np.linalg.inv(h + 1e-3 * np.eye(3))
 
 
+def gtsam_optimizer(p_prior, cov, nb_pos, ranges, sigmas, weights, config):
+    """GTSAM's own loop on the same graph (fg_refine.graph.build_graph, the neighbours held by
+    NonlinearEqualityPoint3): GaussNewtonOptimizer, then Marginals. What GTSAM's optimizer
+    costs per call; not the library's method (no damping, line search or keep-best)."""
+    import gtsam
+
+    from fg_refine.graph import X, build_graph
+
+    use = weights > 0
+    graph, values = build_graph(p_prior, cov, nb_pos[use], ranges[use],
+                                sigmas[use] / np.sqrt(weights[use]), config)
+    for k, pos in enumerate(nb_pos[use]):
+        graph.add(gtsam.NonlinearEqualityPoint3(k + 1, pos))
+    params = gtsam.GaussNewtonParams()
+    params.setMaxIterations(config.max_iterations)
+    result = gtsam.GaussNewtonOptimizer(graph, values, params).optimize()
+    return result.atPoint3(X), gtsam.Marginals(graph, result).marginalCovariance(X)
+
+
+def gtsam_calls(raw, config) -> str:
+    """Median microseconds of the GTSAM calls of one driver step, over the problems ``raw``:
+    build_graph, linearize + hessian, error."""
+    import gtsam
+
+    from fg_refine.graph import build_graph
+
+    built = [build_graph(r[0], r[1], r[2], r[3], r[4] / np.sqrt(r[5]), config) for r in raw]
+    orders = []
+    for r in raw:
+        order = gtsam.Ordering()
+        for key in range(len(r[3]) + 1):
+            order.push_back(key)
+        orders.append(order)
+    cost = {
+        "build": time_per_call(lambda r: build_graph(r[0], r[1], r[2], r[3], r[4] / np.sqrt(r[5]),
+                                                     config), [(r,) for r in raw]),
+        "linearize + hessian": time_per_call(lambda gv, o: gv[0].linearize(gv[1]).hessian(o),
+                                             list(zip(built, orders, strict=True))),
+        "error": time_per_call(lambda gv: gv[0].error(gv[1]), [(gv,) for gv in built]),
+    }
+    return "GTSAM calls of one step    : " + ", ".join(f"{k} {v * 1e6:.1f} us"
+                                                     for k, v in cost.items())
+
+
 def make_problems(count: int, n_nb: int, seed: int):
     """Problems like the published simulation's: 50 m cube, ranges within 20 m."""
     rng = np.random.default_rng(seed)
@@ -95,13 +141,17 @@ def main(argv=None) -> int:
     def by_engine(prior, nbs, config, engine):
         return fr.refine_uav(prior, nbs, config, engine=engine)
 
+    own = [(*r, paper) for r in raw]
+
     # warm up every path (the compiled engine's first call loads numba's cache: ~0.3 s)
     time_per_call(published_loop, raw[:200])
     time_per_call(fr.refine_uav, typed[:200])
     time_per_call(by_engine, compiled[:200])
-    base, gtsam_paper, gtsam_default, comp_paper, comp_default = [], [], [], [], []
+    time_per_call(gtsam_optimizer, own[:200])
+    base, gtsam_paper, gtsam_default, comp_paper, comp_default, floor = [], [], [], [], [], []
     for _ in range(args.repeats):
         base.append(time_per_call(published_loop, raw))
+        floor.append(time_per_call(gtsam_optimizer, own))
         gtsam_paper.append(time_per_call(fr.refine_uav, typed))
         gtsam_default.append(time_per_call(fr.refine_uav, default))
         comp_paper.append(time_per_call(by_engine, compiled))
@@ -120,7 +170,9 @@ def main(argv=None) -> int:
     print(f"refine_uav, default preset  : {fmt(gtsam_default)}")
     print(f"engine='compiled', paper    : {fmt(comp_paper)}")
     print(f"engine='compiled', default  : {fmt(comp_default)}")
-    for label, xs in (("gtsam", gtsam_paper), ("compiled", comp_paper)):
+    print(f"GTSAM's own GN + Marginals  : {fmt(floor)}  (the same graph)")
+    print(gtsam_calls(raw[:1000], paper))
+    for label, xs in (("gtsam", gtsam_paper), ("compiled", comp_paper), ("GTSAM GN", floor)):
         r = sorted(x / b for x, b in zip(xs, base, strict=True))
         print(f"ratio paper/published, {label:8s}: min {r[0]:.3f}  median "
               f"{statistics.median(r):.3f}  max {r[-1]:.3f} over repeats; ratio of medians "
