@@ -328,9 +328,11 @@ class IntegrityConfig(_Validated):
     huber_k : the corner (sigmas, > 0) of the Huber weights that keep one lying neighbour
         from moving the fit (the 95 %-efficiency constant 1.345).
     neighbour_speed_mps : the RMS speed per axis (m/s, >= 0) at which a neighbour moves between
-        writing its message and the range: its reported covariance grows by (speed age)^2 I.
-        A platform figure, not a fitted one: a velocity spread evenly within the published
-        platform's limit of 3 m/s per axis has an RMS of 3 / sqrt(3) = 1.73 m/s.
+        writing its message and the range: its reported covariance grows by (speed age)^2 I,
+        and its error decorrelates from one report to the next by the motion of an epoch
+        (fg_refine.integrity). A platform figure, not a fitted one: a velocity spread evenly
+        within the published platform's limit of 3 m/s per axis has an RMS of 3 / sqrt(3) =
+        1.73 m/s.
     """
 
     enabled: bool = True

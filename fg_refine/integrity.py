@@ -13,8 +13,14 @@ IntegrityConfig.neighbour_speed_mps), taken at the fix:
 where S_j = Sigma_z + Sigma_j and c_j centres the second-order term (a point off by a random
 e lies on average |e_perp|^2 / (2 d) further away; its variance tr((P S)^2) / (2 d^2) joins the
 range noise w_j ~ N(0, sigma_j^2)). The residuals of one window are correlated: n is shared by
-the ranges of one epoch, e_j by all ranges to neighbour j (a filtered state, constant over the
-window). With that covariance C (fg_refine.integrity.FixIntegrity._entries), b is the
+the ranges of one epoch, e_j by the ranges to neighbour j, decorrelating from one report to
+the next as the neighbour's filter corrects it: reports k epochs apart are correlated by rho^k,
+rho = tr(Sigma_j (Sigma_j + Q)^-1) / 3 with Q = (v dt)^2 I the neighbour's motion over an
+epoch (IntegrityConfig.neighbour_speed_mps), the lag-one correlation P (P + Q)^-1 of a
+position filter's error. (Taken as constant over the window, an error the neighbour corrects
+looked like a bias of this UAV's fix: attack-free, 0.13 % of the published world's tests
+exceeded chi2_3(1 - 1e-5), 135 times alpha; with the decorrelation 0.009 %.) With that
+covariance C (fg_refine.integrity.FixIntegrity._entries), b is the
 generalised least-squares fit, Huber-reweighted so that one bad range cannot move it,
 
     b^ = J^-1 U^T C^-1 r,   J = U^T C^-1 U,   T = b^T J b,
@@ -109,6 +115,7 @@ class FixIntegrity:
         self.nb_cov = np.zeros(shape + (3, 3))
         self.fix = np.zeros((rows, window_epochs, 3))  # z (m)
         self.fix_cov = np.zeros((rows, window_epochs, 3, 3))
+        self._step_m2 = 0.0  # a witness's motion per epoch (m^2), at the last check
         self._slot = 0
 
     def _record(self, available, fix, fix_cov, valid, ids, position, rng, sigma,
@@ -161,8 +168,8 @@ class FixIntegrity:
         residuals ||z - p_j|| - d_j, age (B, m) epochs (0 the newest; -1 pads), and C (B, m, m)
         their covariance: range noise sigma_j^2 on the diagonal, the fix's noise
         u_i^T Sigma_z u_k between ranges of one epoch (it is white across epochs), and a
-        neighbour's error u_i^T Sigma_j u_k between ranges to one neighbour (its filtered state:
-        constant over the window)."""
+        neighbour's error u_i^T Sigma_j u_k between ranges to one neighbour, times rho^k for
+        reports k epochs apart (the module docstring)."""
         w_max = self.ok.shape[1]
         row, slot, col = entries
         keep = np.isin(row, tested)
@@ -209,8 +216,17 @@ class FixIntegrity:
         same_epoch = (age[:, :, None] == age[:, None, :]) & (age[:, :, None] >= 0)
         same_nb = (ids[:, :, None] == ids[:, None, :]) & (ids[:, :, None] >= 0)
         nb_part = np.matmul(us_nb, ut)
+        # a neighbour's error is its filter's, corrected every epoch: its reports k epochs
+        # apart are correlated by rho^k, rho = tr(S (S + Q)^-1) / 3 of each report's covariance
+        # S, Q = (v dt)^2 I the witnesses' motion per epoch (the lag-one correlation P (P + Q)^-1
+        # of a position filter's error; Q = 0 would make the error constant over the window)
+        eig = np.linalg.eigvalsh(nb_cov)
+        rho = np.where(age >= 0, np.mean(eig / np.maximum(eig + self._step_m2, 1e-300),
+                                          axis=-1), 0.0)
+        fading = np.sqrt(rho[:, :, None] * rho[:, None, :]) ** np.abs(age[:, :, None]
+                                                                      - age[:, None, :])
         cov = (np.where(same_epoch, np.matmul(us_fix, ut), 0.0)
-               + np.where(same_nb, 0.5 * (nb_part + np.swapaxes(nb_part, 1, 2)), 0.0))
+               + np.where(same_nb, fading * 0.5 * (nb_part + np.swapaxes(nb_part, 1, 2)), 0.0))
         idx = np.arange(m)
         cov[:, idx, idx] += white
         return u, r, age, cov, (offsets, reach)
@@ -338,9 +354,13 @@ class FixIntegrity:
             info = np.where(better[:, None, None], j_w, info)
         return best, bias, info
 
-    def check(self, available, fix, fix_cov, valid, ids, position, rng, sigma, covariance):
+    def check(self, available, fix, fix_cov, valid, ids, position, rng, sigma, covariance,
+              step_m2: float = 0.0):
         """Record this epoch and test: (suspect (B,), T (B,), b^ (B, 3) and its covariance
-        J^-1 (B, 3, 3) from the window that called the fix biased)."""
+        J^-1 (B, 3, 3) from the window that called the fix biased). ``step_m2``: the variance
+        (m^2 per axis) of a witness's motion over one epoch, (v dt)^2, by which its error
+        decorrelates from one report to the next (0: constant over the window)."""
+        self._step_m2 = float(step_m2)
         self._record(available, fix, fix_cov, valid, ids, position, rng, sigma, covariance)
         bias, bias_cov, score = self._fit()
         return available & (score > 1.0), score * self.bias_limit, bias, bias_cov

@@ -378,6 +378,13 @@ class SwarmNodes:
             jumped[rows] = nis > self.integrity.bias_limit
         return jumped, nu, s
 
+    def _witness_step_m2(self, dt) -> float:
+        """(v dt)^2: a witness's motion over this epoch at IntegrityConfig.neighbour_speed_mps
+        (dt the time since the last step, else the motion model's default_dt_s; 0, errors
+        constant over the window, for a model without one and no time given)."""
+        dt = getattr(self.config.motion, "default_dt_s", 0.0) if dt is None else dt
+        return (self.config.integrity.neighbour_speed_mps * dt) ** 2
+
     def _own_fix_test(self, fix_available, fix_position, fix_covariance, sel: _Selection,
                       dt, new_regime):
         """The integrity tests of every row's fix and the state of its error block in the
@@ -402,7 +409,7 @@ class SwarmNodes:
         failed, _, bias, bias_cov = self.integrity.check(
             fix_available, np.asarray(fix_position, dtype=float),
             np.asarray(fix_covariance, dtype=float), witness, sel.ids, sel.position, sel.range,
-            sel.sigma, covariance)
+            sel.sigma, covariance, self._witness_step_m2(dt))
         if self.motion6 is not None:
             jumped, nu, s_cov = self._jumped(fix_available, fix_position, fix_covariance, dt,
                                              new_regime)

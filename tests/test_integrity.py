@@ -122,6 +122,57 @@ def test_false_alarms_stay_near_alpha_when_the_model_holds():
     assert called / (rows * epochs) < 10 * alpha
 
 
+def _filtered_witness_alarms(step_m2, rows=3000, epochs=12, k=3, alpha=1e-3, seed=12):
+    """Honest UAVs whose neighbours report filtered estimates: each error an AR(1) process of
+    stationary covariance S = 4 I and lag-one correlation S (S + q)^-1 = 4 / 7 (q = 3 m^2,
+    the motion of a UAV at 1.73 m/s over a 1 s epoch), the fix and ranges white. The share of
+    UAV-epochs the test calls suspect when it is told ``step_m2``."""
+    rng = np.random.default_rng(seed)
+    test = FixIntegrity(rows, window_epochs=6, width=k, false_alarm=alpha, huber_k=1.345)
+    s_m2, rho = 4.0, 4.0 / 7.0
+    truth = rng.uniform(-5, 5, (rows, 3))
+    nb_true = truth[:, None, :] + rng.normal(0, 10.0, (rows, k, 3))
+    nb_err = rng.normal(0, np.sqrt(s_m2), (rows, k, 3))
+    fix_cov = np.broadcast_to(np.eye(3), (rows, 3, 3))
+    called = 0
+    for _ in range(epochs):
+        nb_err = rho * nb_err + np.sqrt((1 - rho**2) * s_m2) * rng.normal(size=nb_err.shape)
+        fix = truth + rng.normal(size=(rows, 3))
+        ranges = np.linalg.norm(nb_true - truth[:, None, :], axis=2) + rng.normal(0, 0.3, (rows, k))
+        called += int(test.check(np.ones(rows, bool), fix, fix_cov, np.ones((rows, k), bool),
+                                 np.tile(np.arange(k), (rows, 1)), nb_true + nb_err, ranges,
+                                 np.full((rows, k), 0.3),
+                                 np.broadcast_to(s_m2 * np.eye(3), (rows, k, 3, 3)),
+                                 step_m2)[0].sum())
+    return called / (rows * epochs)
+
+
+def test_a_witness_error_decorrelates_by_its_motion():
+    """Witnesses whose errors are filtered estimates, corrected every epoch: modelled as
+    constant over the window (step_m2 = 0, the test before 2026-12-15's seventh session) the
+    test calls 35 times alpha of honest UAV-epochs suspect, with the decorrelation rho =
+    tr(S (S + Q)^-1) / 3 about alpha (measured: 3.5 % against 0.11 %, alpha 0.1 %)."""
+    assert _filtered_witness_alarms(3.0) < 2e-3
+    assert _filtered_witness_alarms(0.0) > 1e-2
+
+
+def test_the_decorrelation_by_hand():
+    """Two epochs of one witness, S = 3 I, Q = 3 I: rho = 1/2 per epoch, so the window's
+    covariance between its two ranges along one line of sight is u^T S u rho = 1.5 m^2."""
+    test = FixIntegrity(1, window_epochs=2, width=1, false_alarm=1e-3, huber_k=1.345)
+    nb = np.array([[[10.0, 0.0, 0.0]]])
+    for _ in range(2):
+        test.check(np.array([True]), np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 1), bool),
+                   np.array([[5]]), nb, np.array([[10.0]]), np.full((1, 1), 0.3),
+                   3.0 * np.eye(3)[None, None], 3.0)
+    entries = np.nonzero(test.ok)
+    _, _, _, cov, _ = test._entries(entries, np.array([0]))
+    assert cov[0, 0, 1] == pytest.approx(1.5)
+    # on the diagonal: range 0.3^2, fix 1, witness 3, and the second order tr((P S)^2) / (2 d^2)
+    # = 2 * 4^2 / 200 of S = 1 + 3 m^2 off the line of sight
+    assert cov[0, 0, 0] == pytest.approx(0.09 + 1.0 + 3.0 + 0.16)
+
+
 def test_packing_rows_in_groups_changes_no_answer(monkeypatch):
     """The rows are packed by their count of ranges for speed; one pack of all gives the same
     verdicts, statistics and estimates."""
