@@ -115,11 +115,12 @@ class FixIntegrity:
         self.nb_cov = np.zeros(shape + (3, 3))
         self.fix = np.zeros((rows, window_epochs, 3))  # z (m)
         self.fix_cov = np.zeros((rows, window_epochs, 3, 3))
-        self._step_m2 = 0.0  # a witness's motion per epoch (m^2), at the last check
+        # rho of each report: how much of its error the witness still has one epoch later
+        self.nb_rho = np.zeros(shape)
         self._slot = 0
 
     def _record(self, available, fix, fix_cov, valid, ids, position, rng, sigma,
-                covariance) -> None:
+                covariance, step_m2) -> None:
         """This epoch's ranges (where there is a fix and ``valid``: a message with a reported
         covariance) into the window's oldest slot."""
         width = min(self.ok.shape[2], valid.shape[1])
@@ -133,6 +134,13 @@ class FixIntegrity:
         self.range[:, s, :width] = np.where(ok, rng[:, :width], 0.0)
         self.white[:, s, :width] = np.where(ok, sigma[:, :width] ** 2, 1.0)
         self.nb_cov[:, s, :width] = np.where(ok[..., None, None], covariance[:, :width], 0.0)
+        # a witness's error is its filter's, corrected every epoch: its reports k epochs apart
+        # are correlated by rho^k, rho = tr(S (S + Q)^-1) / 3 of each report's covariance S,
+        # Q = (v dt)^2 I its motion over the epoch (the lag-one correlation P (P + Q)^-1 of a
+        # position filter's error; Q = 0 would make the error constant over the window)
+        eig = np.linalg.eigvalsh(self.nb_cov[:, s])
+        self.nb_rho[:, s] = np.where(self.ok[:, s], np.mean(
+            eig / np.maximum(eig + step_m2, 1e-300), axis=-1), 0.0)
         self.fix[:, s], self.fix_cov[:, s] = fix, fix_cov
         self._slot = (s + 1) % self.ok.shape[1]
 
@@ -216,13 +224,8 @@ class FixIntegrity:
         same_epoch = (age[:, :, None] == age[:, None, :]) & (age[:, :, None] >= 0)
         same_nb = (ids[:, :, None] == ids[:, None, :]) & (ids[:, :, None] >= 0)
         nb_part = np.matmul(us_nb, ut)
-        # a neighbour's error is its filter's, corrected every epoch: its reports k epochs
-        # apart are correlated by rho^k, rho = tr(S (S + Q)^-1) / 3 of each report's covariance
-        # S, Q = (v dt)^2 I the witnesses' motion per epoch (the lag-one correlation P (P + Q)^-1
-        # of a position filter's error; Q = 0 would make the error constant over the window)
-        eig = np.linalg.eigvalsh(nb_cov)
-        rho = np.where(age >= 0, np.mean(eig / np.maximum(eig + self._step_m2, 1e-300),
-                                          axis=-1), 0.0)
+        rho = np.zeros((b_rows, m))
+        rho[row, at] = self.nb_rho[slot_row, slot, col]  # per report (_record)
         fading = np.sqrt(rho[:, :, None] * rho[:, None, :]) ** np.abs(age[:, :, None]
                                                                       - age[:, None, :])
         cov = (np.where(same_epoch, np.matmul(us_fix, ut), 0.0)
@@ -360,7 +363,7 @@ class FixIntegrity:
         J^-1 (B, 3, 3) from the window that called the fix biased). ``step_m2``: the variance
         (m^2 per axis) of a witness's motion over one epoch, (v dt)^2, by which its error
         decorrelates from one report to the next (0: constant over the window)."""
-        self._step_m2 = float(step_m2)
-        self._record(available, fix, fix_cov, valid, ids, position, rng, sigma, covariance)
+        self._record(available, fix, fix_cov, valid, ids, position, rng, sigma, covariance,
+                     float(step_m2))
         bias, bias_cov, score = self._fit()
         return available & (score > 1.0), score * self.bias_limit, bias, bias_cov

@@ -246,19 +246,19 @@ class SwarmNodes:
         prev = self._fix_trace
         return fix_available & ~((trace <= REGIME_CHANGE * prev) & (prev <= REGIME_CHANGE * trace))
 
-    def _fix_error(self, fix_available, fix_cov, dt_s, new_regime):
-        """This epoch's fix-error process (motion.FixError) with the estimated correlation (1,
-        no fading, where the fix is suspect, and the receiver's new error of each epoch then a
-        noise of the fix; a walk where no sample has estimated it yet), or None without an
-        estimated fix error."""
-        if self.fix_correlation is None:
+    def _fix_error(self, fix_available, fix_cov, dt_s, new_regime, estimate):
+        """This epoch's fix-error process (motion.FixError) with the correlation ``estimate``
+        gives (a fixerror.FixCorrelation; 1, no fading, where the fix is suspect, and the
+        receiver's new error of each epoch then a noise of the fix; a walk where no sample has
+        estimated it yet), or None without an estimated fix error."""
+        if estimate is None:
             return None
         dt = self.config.motion.default_dt_s if dt_s is None else dt_s
-        estimated = self.fix_correlation.rho(dt)
+        estimated = estimate.rho(dt)
         sigma = np.where(fix_available[:, None, None], fix_cov, self._fix_sigma)
         noise = np.where(self.fix_suspect[:, None, None],
                          (1.0 - estimated**2)[:, None, None] * sigma, 0.0)
-        unknown = ~self.fix_correlation.sampled & ~self.fix_suspect
+        unknown = ~estimate.sampled & ~self.fix_suspect
         return motion.FixError(np.where(self.fix_suspect | unknown, 1.0, estimated), sigma,
                                new_regime, noise, unknown)
 
@@ -273,29 +273,27 @@ class SwarmNodes:
         fix_available = np.asarray(fix_available, dtype=bool)
         mode, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
         new_regime = self._new_regime(fix_available, fix_covariance)
-        kept = self.fix_correlation
-        if kept is not None:  # the fix's own sample counts, as in step, on a copy
-            self.fix_correlation = copy.deepcopy(kept)
-            self._observe_fix(fix_available, fix_position, fix_cov, new_regime, dt_s)
-        try:
-            pos, cov, state6 = self._prior(fix_available, fix_position, fix_cov, new_regime,
-                                           dt_s, velocity, velocity_cov, bias_accel)
-        finally:
-            self.fix_correlation = kept
+        # the fix's own sample counts, as in step, on a copy of the estimate
+        estimate = self._observe_fix(copy.deepcopy(self.fix_correlation), fix_available,
+                                     fix_position, fix_cov, new_regime, dt_s)
+        pos, cov, state6 = self._prior(fix_available, fix_position, fix_cov, new_regime, dt_s,
+                                       velocity, velocity_cov, bias_accel, estimate)
         return pos, cov, mode, state6
 
-    def _observe_fix(self, fix_available, fix_position, fix_cov, new_regime, dt_s) -> None:
-        """This epoch's fixes into the fix-error correlation's estimate (fg_refine.fixerror),
-        before they are fused: a fix's own sample counts for the rho it is fused with."""
-        if self.fix_correlation is not None:
+    def _observe_fix(self, estimate, fix_available, fix_position, fix_cov, new_regime, dt_s):
+        """This epoch's fixes into ``estimate`` (a fixerror.FixCorrelation, or None), before
+        they are fused: a fix's own sample counts for the rho it is fused with. Returns it."""
+        if estimate is not None:
             dt = self.config.motion.default_dt_s if dt_s is None else dt_s
-            self.fix_correlation.observe(fix_available, fix_position, fix_cov, new_regime, dt)
+            estimate.observe(fix_available, fix_position, fix_cov, new_regime, dt)
+        return estimate
 
     def _prior(self, fix_available, fix_position, fix_cov, new_regime, dt_s, velocity,
-               velocity_cov, bias_accel):
-        """:meth:`bootstrap` from the inflated fix covariances and the rows starting a new
-        regime: (prior mean, prior covariance, motion state)."""
-        fix_error = self._fix_error(fix_available, fix_cov, dt_s, new_regime)
+               velocity_cov, bias_accel, estimate):
+        """:meth:`bootstrap` from the inflated fix covariances, the rows starting a new regime
+        and the fix-error correlation ``estimate``: (prior mean, prior covariance, motion
+        state)."""
+        fix_error = self._fix_error(fix_available, fix_cov, dt_s, new_regime, estimate)
         return motion.carry(self.config.motion, self.position, self.covariance, self.motion6,
                             self.has_state, fix_available, fix_position, fix_cov, dt_s,
                             velocity, velocity_cov, bias_accel, fix_error, self._fresh)
@@ -462,7 +460,7 @@ class SwarmNodes:
         dt = cfg.motion.default_dt_s if dt_s is None else float(dt_s)
         b = self.position.shape[0]
         none = np.zeros(b, dtype=bool)
-        fe = self._fix_error(none, self._fix_sigma, dt, none)
+        fe = self._fix_error(none, self._fix_sigma, dt, none, self.fix_correlation)
         x, p = motion.predict(*self.motion6, dt, cfg.motion.accel_sigma_mps2, fix_error=fe)
         independent = None
         if self._fresh is not None:
@@ -555,10 +553,11 @@ class SwarmNodes:
                 fix_available = fix_available & ~self.fix_suspect
                 bias_accel = None
         mode, fix_cov = self._inflated(fix_available, fix_covariance, fix_low_confidence)
-        self._observe_fix(fix_available, fix_position, fix_cov, new_regime, dt)
+        self._observe_fix(self.fix_correlation, fix_available, fix_position, fix_cov,
+                          new_regime, dt)
         prior_pos, prior_cov, state6 = self._prior(fix_available, fix_position, fix_cov,
                                                    new_regime, dt, velocity, velocity_cov,
-                                                   bias_accel)
+                                                   bias_accel, self.fix_correlation)
         self._remember_fix(fix_available, fix_covariance, fix_cov)
         stateless = np.flatnonzero(~fix_available & ~self.has_state)
         if stateless.size:

@@ -133,7 +133,7 @@ def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario)
 
 
 #: Measured cost of one UAV-epoch (docs/benchmarks.md, 2 cores): seconds by engine (the node's
-#: two, and the centralized presets' smoother), and bytes of the tidy arrays plus the epoch's
+#: three, and the centralized presets' smoother), and bytes of the tidy arrays plus the epoch's
 #: working arrays per candidate message.
 SECONDS_PER_UAV_EPOCH = {"compiled": 1e-5, "batch": 1e-5, "gtsam": 5e-4, "centralized": 2.5e-3}
 BYTES_PER_UAV_EPOCH = 8 * len(COLUMNS)
