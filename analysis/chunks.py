@@ -5,7 +5,8 @@ the name of a reduction). :func:`compute` simulates it with ``sim.run_many_array
 the (runs, epochs, UAVs) arrays of the columns its reduction reads; the calling process makes
 the reduced table of them (:func:`as_frame`, with ``analysis.metrics``). A worker imports
 neither pandas nor this package's other modules, so a spawned one starts in about 0.15 s
-instead of half a second.
+instead of half a second (and a forked one, which the CLI starts before it imports pandas, at
+once).
 
 The reductions, per run r and epoch t (means over UAVs, NaN entries left out):
 
@@ -88,12 +89,13 @@ def compute(task: Task) -> dict:
     """Run one chunk (the function every executor calls); columns, not yet a table."""
     scenario = sim.Scenario.from_dict(task.scenario)
     cramer_rao = task.reducer == "rows"  # the reduced tables never read the bound columns
+    names = NEEDS.get(task.reducer)  # None: every column (and an unknown reducer fails below)
     if task.backend != "gtsam":
         out = sim.run_many_arrays(scenario, list(task.seeds), run_offset=task.offset,
-                                  backend=task.backend, cramer_rao=cramer_rao)
+                                  backend=task.backend, cramer_rao=cramer_rao, columns=names)
     else:  # one UavNode graph per UAV and epoch, a run at a time
         parts = [sim.run_many_arrays(scenario, [s], run_offset=task.offset + k,
-                                     backend="gtsam", cramer_rao=cramer_rao)
+                                     backend="gtsam", cramer_rao=cramer_rao, columns=names)
                  for k, s in enumerate(task.seeds)]
         out = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
     if task.reducer == "rows":

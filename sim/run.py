@@ -252,17 +252,26 @@ def _candidates(ep: Epoch, b: int, with_covariance: bool, lead_s: float = 0.0) -
                          independent=ind)
 
 
+#: The columns every run fills whatever is asked (cheap; the smoother's rewrite reads truth).
+_ALWAYS = ("run", "seed", "epoch", "uav", "honest", "cohort", "truth_x", "truth_y", "truth_z")
+
+
 class _Columns:
-    """The (R, T, N) arrays of COLUMNS, filled epoch by epoch."""
+    """The (R, T, N) arrays of COLUMNS (or of ``names`` and _ALWAYS), filled epoch by epoch."""
 
     def __init__(self, world: SimWorld, seeds, epochs: int, run_offset: int,
-                 cramer_rao: bool) -> None:
+                 cramer_rao: bool, names=None) -> None:
         r_count, n = world.r_count, world.n
+        wanted = set(COLUMNS) if names is None else set(names) | set(_ALWAYS)
+        bounds = {"crlb_trace_m2", "crlb_nbunc_trace_m2", "pcrlb_trace_m2"}
+        cramer_rao = cramer_rao and bool(bounds & wanted)
         self.world, self.cramer_rao = world, cramer_rao
         self.honest = ~world.malicious
         shape = (r_count, epochs, n)
-        out = {name: np.full(shape, np.nan) for name in COLUMNS if name != "mode"}
-        out["mode"] = np.full(shape, NO_NODE, dtype=np.int8)
+        out = {name: np.full(shape, np.nan) for name in COLUMNS
+               if name != "mode" and name in wanted}
+        if "mode" in wanted:
+            out["mode"] = np.full(shape, NO_NODE, dtype=np.int8)
         out["run"][:] = (run_offset + np.arange(r_count))[:, None, None]
         out["seed"][:] = np.array(seeds, dtype=float)[:, None, None]
         out["epoch"][:] = np.arange(epochs)[None, :, None]
@@ -288,8 +297,10 @@ class _Columns:
         valid = ids >= 0
         run_idx = np.repeat(np.arange(r_count), n)
         is_bad = valid & mal[run_idx[:, None], np.maximum(ids, 0)]
-        o[total][:] = np.where(h, valid.sum(1).reshape(r_count, n), np.nan)
-        o[bad][:] = np.where(h, is_bad.sum(1).reshape(r_count, n), np.nan)
+        if total in o:
+            o[total][:] = np.where(h, valid.sum(1).reshape(r_count, n), np.nan)
+        if bad in o:
+            o[bad][:] = np.where(h, is_bad.sum(1).reshape(r_count, n), np.nan)
 
     def write(self, ep: Epoch, step: fr.SwarmStep, broadcast_cov: np.ndarray) -> None:
         """Epoch ep.t's columns from the world and the nodes' step."""
@@ -298,24 +309,31 @@ class _Columns:
         ref_pos = step.position.reshape(r_count, n, 3)
         ref_cov = step.covariance.reshape(r_count, n, 3, 3)
         o = {name: self.out[name][:, ep.t] for name in self.out}
-        o["cold"][:] = ep.cold
-        o["fix_available"][:] = ep.available
-        o["own_fix_attacked"][:] = ep.own_fix_attacked
-        o["own_fix_suspect"][:] = h & step.own_fix_suspect.reshape(r_count, n)
-        o["mode"][:] = np.where(h, step.mode.reshape(r_count, n), NO_NODE)
+
+        def put(name, value) -> None:  # value: a function, called only for a wanted column
+            if name in o:
+                o[name][:] = value()
+
+        put("cold", lambda: ep.cold)
+        put("fix_available", lambda: ep.available)
+        put("own_fix_attacked", lambda: ep.own_fix_attacked)
+        put("own_fix_suspect", lambda: h & step.own_fix_suspect.reshape(r_count, n))
+        put("mode", lambda: np.where(h, step.mode.reshape(r_count, n), NO_NODE))
         for axis, c in enumerate("xyz"):
             o[f"truth_{c}"][:] = pos[..., axis]
-            o[f"local_{c}"][:] = np.where(ep.available, ep.fix_pos[..., axis], np.nan)
-            o[f"baseline_{c}"][:] = ep.baseline[..., axis]
-        o["local_err"][:] = np.where(ep.available, np.linalg.norm(ep.fix_pos - pos, axis=-1),
-                                     np.nan)
-        o["baseline_err"][:] = np.linalg.norm(ep.baseline - pos, axis=-1)
+            put(f"local_{c}", lambda a=axis: np.where(ep.available, ep.fix_pos[..., a], np.nan))
+            put(f"baseline_{c}", lambda a=axis: ep.baseline[..., a])
+        put("local_err", lambda: np.where(ep.available, np.linalg.norm(ep.fix_pos - pos, axis=-1),
+                                          np.nan))
+        put("baseline_err", lambda: np.linalg.norm(ep.baseline - pos, axis=-1))
         self._refined(o, pos, ref_pos, ref_cov)
-        o["n_neighbours"][:] = ep.n_heard
-        o["n_used"][:] = np.where(h, step.n_used.reshape(r_count, n), np.nan)
-        self._counts(o, np.where(step.checked_flagged, step.checked, -1), "n_flagged",
-                     "n_flagged_malicious")
-        self._counts(o, step.checked, "n_selected", "n_selected_malicious")
+        put("n_neighbours", lambda: ep.n_heard)
+        put("n_used", lambda: np.where(h, step.n_used.reshape(r_count, n), np.nan))
+        if {"n_flagged", "n_flagged_malicious"} & o.keys():
+            self._counts(o, np.where(step.checked_flagged, step.checked, -1), "n_flagged",
+                         "n_flagged_malicious")
+        if {"n_selected", "n_selected_malicious"} & o.keys():
+            self._counts(o, step.checked, "n_selected", "n_selected_malicious")
         if self.cramer_rao:
             self._crlb(o, ep, step.selected, broadcast_cov)
         if self.bound is not None:
@@ -325,10 +343,14 @@ class _Columns:
         """The refined columns of one epoch ((R, N) views) from the estimates."""
         h = self.honest
         for axis, c in enumerate("xyz"):
-            o[f"refined_{c}"][:] = np.where(h, ref_pos[..., axis], np.nan)
-        o["refined_err"][:] = np.where(h, np.linalg.norm(ref_pos - truth, axis=-1), np.nan)
-        o["refined_trace_m2"][:] = np.where(h, np.trace(ref_cov, axis1=-2, axis2=-1), np.nan)
-        o["refined_nees"][:] = np.where(h, _nees(ref_pos - truth, ref_cov, h), np.nan)
+            if f"refined_{c}" in o:
+                o[f"refined_{c}"][:] = np.where(h, ref_pos[..., axis], np.nan)
+        if "refined_err" in o:
+            o["refined_err"][:] = np.where(h, np.linalg.norm(ref_pos - truth, axis=-1), np.nan)
+        if "refined_trace_m2" in o:
+            o["refined_trace_m2"][:] = np.where(h, np.trace(ref_cov, axis1=-2, axis2=-1), np.nan)
+        if "refined_nees" in o:
+            o["refined_nees"][:] = np.where(h, _nees(ref_pos - truth, ref_cov, h), np.nan)
 
     def rewrite_refined(self, position: np.ndarray, covariance: np.ndarray) -> None:
         """Every epoch's refined columns again, from (T, R * N, 3) positions and (T, R * N, 3,
@@ -382,10 +404,12 @@ def _nees(err: np.ndarray, cov: np.ndarray, honest: np.ndarray) -> np.ndarray:
 
 def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 0,
                     messages: list | None = None, backend: str = "batch",
-                    cramer_rao: bool = True, world=None) -> dict[str, np.ndarray]:
+                    cramer_rao: bool = True, world=None,
+                    columns: Sequence[str] | None = None) -> dict[str, np.ndarray]:
     """:func:`run_many_lockstep` before it becomes a table: one (R, T, N) array per name of
-    ``COLUMNS`` (R runs, T epochs, N UAVs; float, NaN where a value does not exist, ``mode`` int8
-    codes of fg_refine.MODES with NO_NODE for malicious UAVs).
+    ``COLUMNS``, or of ``columns`` (and run, seed, epoch, uav, honest, cohort and truth) when
+    given, the others not computed (R runs, T epochs, N UAVs; float, NaN where a value does
+    not exist, ``mode`` int8 codes of fg_refine.MODES with NO_NODE for malicious UAVs).
 
     Every UAV of every run is one row of one ``fg_refine.SwarmNodes``; ``backend`` is its solver
     engine (``batch``: numpy, ``gtsam``: a GTSAM graph per UAV). ``world``: a recorded world
@@ -408,7 +432,9 @@ def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 
     check_footprint(scenario, len(seeds), backend)
     sw = SimWorld(scenario, seeds, world, messages, run_offset)
     estimator = _Estimator(scenario, sw, backend)
-    columns = _Columns(sw, seeds, w.epochs, run_offset, cramer_rao)
+    if columns is not None and set(columns) - set(COLUMNS):
+        raise fr.FgRefineError(f"unknown columns: {sorted(set(columns) - set(COLUMNS))}")
+    columns = _Columns(sw, seeds, w.epochs, run_offset, cramer_rao, columns)
     honest = columns.honest
     broadcast_pos, broadcast_cov = sw.initial.copy(), sw.initial_cov.copy()
     broadcast_ind = estimator.initial_independent(broadcast_cov)

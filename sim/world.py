@@ -10,6 +10,7 @@ as drawing epoch by epoch); draws per link are made each epoch, in a canonical l
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 
 import numpy as np
 
@@ -30,10 +31,9 @@ DENSE_DISCOVERY_MAX = 200
 
 
 def streams(seed: int) -> dict[str, np.random.Generator]:
-    """One generator per component, spawned from ``SeedSequence(seed)``."""
-    children = np.random.SeedSequence(seed).spawn(len(STREAMS))
-    return {name: np.random.default_rng(child)
-            for name, child in zip(STREAMS, children, strict=True)}
+    """One generator per component, spawned from ``SeedSequence(seed)`` (each made when it is
+    first read)."""
+    return _Streams(seed)
 
 
 def reflect(p: np.ndarray, v: np.ndarray, box_m: float) -> None:
@@ -52,35 +52,37 @@ def range_sigma(distance_m: np.ndarray, scenario: Scenario) -> np.ndarray:
     return scenario.ranging.sigma0_m + scenario.ranging.slope * distance_m
 
 
-class RunDraws:
-    """Everything one run draws per UAV, made at its start from the run's streams.
+class _Streams(dict):
+    """The run's generators by name (STREAMS), each made on first use: stream k is the k-th
+    child of ``SeedSequence(seed).spawn(len(STREAMS))``, i.e. ``SeedSequence(seed,
+    spawn_key=(k,))``, the same generator whenever it is made (spawning all fourteen children
+    costs about 0.1 ms a run, and a run reads a few of them)."""
 
-    truth0 (N, 3), velocity0 (N, 3), accel (T, N, 3) motion noise; scale (N,); malicious (N,)
-    and cohort (N,) masks; initial (N, 3) the noisy state before epoch 0; fix_noise (T, N, 3)
-    standard normals; loss_u (T, N) uniforms; velocity_noise (T, N, 3) standard normals of the
-    velocity sensor (None without one). ``rng`` keeps the streams for per-epoch link and
-    attack draws.
-    """
+    def __init__(self, seed: int) -> None:
+        super().__init__()
+        self._seed = seed
 
-    def __init__(self, scenario: Scenario, seed: int) -> None:
-        w, m, fx, adv = scenario.world, scenario.motion, scenario.fixes, scenario.adversary
+    def __missing__(self, name: str) -> np.random.Generator:
+        child = np.random.SeedSequence(self._seed, spawn_key=(STREAMS.index(name),))
+        gen = self[name] = np.random.default_rng(child)
+        return gen
+
+
+class _BaseDraws:
+    """What a run draws per UAV that no adversary setting changes (the motion, fix scales,
+    initial states, fix noise, losses, cohort, velocity noise and link key): a function of the
+    seed and the world, motion and fixes sections alone, so the runs of a sweep's points and
+    arms, which share their seeds, make it once (:func:`_base_draws`). Read-only."""
+
+    def __init__(self, world, motion, fixes, seed: int) -> None:
+        w, m, fx = world, motion, fixes
         n, t = w.n_uavs, w.epochs
-        self.rng = rng = streams(seed)
+        rng = _Streams(seed)
         self.truth0 = rng["motion"].uniform(0.0, w.box_m, (n, 3))
         self.velocity0 = np.clip(rng["motion"].normal(0.0, m.init_speed_sigma_mps, (n, 3)),
                                  -m.init_speed_clip_mps, m.init_speed_clip_mps)
         self.accel = rng["motion"].normal(0.0, m.accel_sigma_mps, (t, n, 3))
         self.scale = rng["scales"].uniform(fx.scale_min_m, fx.scale_max_m, n)
-        self.malicious = np.zeros(n, dtype=bool)
-        n_bad = int(round(adv.fraction * n))
-        self.malicious[rng["adversary_choice"].choice(n, size=n_bad, replace=False)] = True
-        #: the own-fix attack of this run (sim.adversary.OwnFix), or None: its victims are
-        #: the UAVs drawn above, and then nobody is malicious
-        self.own_fix = None
-        if adv.attack in OWN_FIX_ATTACKS:
-            self.own_fix = OwnFix.draw(adv, w.box_m, self.malicious, rng["own_fix"])
-            self.n_victims = n_bad
-            self.malicious = np.zeros(n, dtype=bool)
         self.cohort = np.zeros(n, dtype=bool)
         if fx.cohort_size:
             k = min(fx.cohort_size, n)
@@ -91,11 +93,67 @@ class RunDraws:
             self.fix_noise = gauss_markov(self.fix_noise, math.exp(-w.dt_s / fx.correlation_s),
                                           restart=fx.cold_epochs)
         self.loss_u = rng["loss"].random((t, n))
-        #: (T, N, 3) standard normals of the velocity sensor, or None without one
         self.velocity_noise = rng["velocity"].normal(0.0, 1.0, (t, n, 3)) \
             if fx.velocity_sigma_mps > 0 else None
-        #: the key of this run's per-link offsets and scale errors (link_normals)
         self.link_key = int(rng["link_errors"].integers(0, 2**63))
+        self.nbytes = sum(a.nbytes for a in vars(self).values() if isinstance(a, np.ndarray))
+        for a in vars(self).values():
+            if isinstance(a, np.ndarray):
+                a.flags.writeable = False
+
+
+#: The base draws kept for reuse, most recent last, and the most bytes they may hold.
+_BASE_CACHE: OrderedDict = OrderedDict()
+BASE_CACHE_BYTES = 64 * 2**20
+
+
+def _base_draws(scenario: Scenario, seed: int) -> _BaseDraws:
+    """The run's :class:`_BaseDraws`, from the cache when a run of the same seed, world, motion
+    and fixes was drawn before in this process (least recently used ones dropped beyond
+    BASE_CACHE_BYTES)."""
+    key = (int(seed), scenario.world, scenario.motion, scenario.fixes)
+    base = _BASE_CACHE.get(key)
+    if base is not None:
+        _BASE_CACHE.move_to_end(key)
+        return base
+    base = _BaseDraws(scenario.world, scenario.motion, scenario.fixes, seed)
+    if base.nbytes <= BASE_CACHE_BYTES:
+        _BASE_CACHE[key] = base
+        held = sum(b.nbytes for b in _BASE_CACHE.values())
+        while held > BASE_CACHE_BYTES:
+            held -= _BASE_CACHE.popitem(last=False)[1].nbytes
+    return base
+
+
+class RunDraws:
+    """Everything one run draws per UAV, made at its start from the run's streams.
+
+    truth0 (N, 3), velocity0 (N, 3), accel (T, N, 3) motion noise; scale (N,); malicious (N,)
+    and cohort (N,) masks; initial (N, 3) the noisy state before epoch 0; fix_noise (T, N, 3)
+    standard normals; loss_u (T, N) uniforms; velocity_noise (T, N, 3) standard normals of the
+    velocity sensor (None without one). The arrays that the adversary does not change are
+    shared, read-only, between runs of the same seed (:func:`_base_draws`). ``rng`` keeps the
+    streams for per-epoch link and attack draws (fresh for every run).
+    """
+
+    def __init__(self, scenario: Scenario, seed: int) -> None:
+        n, adv = scenario.world.n_uavs, scenario.adversary
+        base = _base_draws(scenario, seed)
+        self.truth0, self.velocity0, self.accel = base.truth0, base.velocity0, base.accel
+        self.scale, self.cohort, self.initial = base.scale, base.cohort, base.initial
+        self.fix_noise, self.loss_u = base.fix_noise, base.loss_u
+        self.velocity_noise, self.link_key = base.velocity_noise, base.link_key
+        self.rng = rng = _Streams(seed)
+        self.malicious = np.zeros(n, dtype=bool)
+        n_bad = int(round(adv.fraction * n))
+        self.malicious[rng["adversary_choice"].choice(n, size=n_bad, replace=False)] = True
+        #: the own-fix attack of this run (sim.adversary.OwnFix), or None: its victims are
+        #: the UAVs drawn above, and then nobody is malicious
+        self.own_fix = None
+        if adv.attack in OWN_FIX_ATTACKS:
+            self.own_fix = OwnFix.draw(adv, scenario.world.box_m, self.malicious, rng["own_fix"])
+            self.n_victims = n_bad
+            self.malicious = np.zeros(n, dtype=bool)
 
 
 def links_within(position: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:

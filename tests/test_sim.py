@@ -281,3 +281,66 @@ def test_correlated_fix_errors_in_the_run():
     # the published model is untouched when the options are off
     pd.testing.assert_frame_equal(white, sim.run(sim.Scenario.paper().with_(
         fixes={"loss_probability": 0.0, "correlation_s": 0.0}), 2))
+
+
+def test_streams_made_on_demand_are_the_spawned_children():
+    # second path: numpy's own SeedSequence.spawn, every stream made up front
+    from sim.world import STREAMS
+
+    for seed in (0, 7, 2**40 + 3):
+        children = np.random.SeedSequence(seed).spawn(len(STREAMS))
+        lazy = sim.streams(seed)
+        for name in reversed(STREAMS):  # the order they are first read in does not matter
+            want = np.random.default_rng(children[STREAMS.index(name)]).random(4)
+            assert (lazy[name].random(4) == want).all(), name
+
+
+def test_cached_draws_equal_fresh_ones_and_are_shared_read_only():
+    from sim import world
+
+    scenario = sim.Scenario.paper()
+    world._BASE_CACHE.clear()
+    fresh = world.RunDraws(scenario, 99)
+    again = world.RunDraws(scenario.with_(adversary={"fraction": 0.5}), 99)  # from the cache
+    assert again.accel is fresh.accel and again.fix_noise is fresh.fix_noise
+    assert again.malicious.sum() == 5 and fresh.malicious.sum() == 2  # adversary drawn per run
+    world._BASE_CACHE.clear()
+    rebuilt = world.RunDraws(scenario, 99)
+    for name in ("truth0", "velocity0", "accel", "scale", "initial", "fix_noise", "loss_u",
+                 "cohort", "malicious"):
+        assert (getattr(rebuilt, name) == getattr(fresh, name)).all(), name
+    assert rebuilt.link_key == fresh.link_key
+    with pytest.raises(ValueError):
+        fresh.accel[0, 0, 0] = 1.0
+    other = world.RunDraws(scenario.with_(fixes={"correlation_s": 30.0}), 99)
+    assert not (other.fix_noise == fresh.fix_noise).all()  # another fixes section: its own
+
+
+def test_the_draw_cache_keeps_within_its_bytes(monkeypatch):
+    from sim import world
+
+    world._BASE_CACHE.clear()
+    scenario = sim.Scenario.paper()
+    one = world._BaseDraws(scenario.world, scenario.motion, scenario.fixes, 0).nbytes
+    monkeypatch.setattr(world, "BASE_CACHE_BYTES", 3 * one)
+    for seed in range(10):
+        world.RunDraws(scenario, seed)
+    assert [k[0] for k in world._BASE_CACHE] == [7, 8, 9]
+    world.RunDraws(scenario, 8)  # a hit moves it to the end
+    world.RunDraws(scenario, 10)
+    assert [k[0] for k in world._BASE_CACHE] == [9, 8, 10]  # the least recent, 7, dropped
+    world._BASE_CACHE.clear()
+
+
+def test_asking_for_some_columns_gives_the_same_values():
+    scenario = sim.Scenario.paper().with_(world={"epochs": 6})
+    full = sim.run_many_arrays(scenario, [3, 4], cramer_rao=False)
+    some = sim.run_many_arrays(scenario, [3, 4], cramer_rao=False,
+                               columns=["refined_err", "local_err", "n_flagged",
+                                        "n_selected_malicious"])
+    assert {"refined_err", "local_err", "n_flagged", "run", "truth_x"} <= set(some)
+    assert "refined_nees" not in some and "mode" not in some
+    for name, values in some.items():
+        np.testing.assert_array_equal(values, full[name], err_msg=name)
+    with pytest.raises(fr.FgRefineError, match="unknown columns"):
+        sim.run_many_arrays(scenario, [3], columns=["refined_err", "nonsense"])
