@@ -21,7 +21,6 @@ from . import experiments as ex
 from .executors import DEFAULT_CHUNK_RUNS, EXECUTORS, Runner
 from .io import TABLE_FORMATS, OutputError, prepare_out_dir, read_table, save_figure, write_table
 from .progress import ProgressBar
-from .reproduce import paper_comparison, spread_table
 
 
 class _Figures:
@@ -326,16 +325,26 @@ def cmd_malicious(args, out: Path) -> list[Path]:
 
 def cmd_reproduce(args, out: Path) -> list[Path]:
     scenario = _scenario(args, preset_default="paper")
-    rows = sim.run(scenario, PAPER_SNAPSHOT_SEED, backend=args.backend)
-    written = [write_table(rows, out / "epochs", args.tables),
-               save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
-                           args.format)]
+    written: list[Path] = []
+
+    def snapshot() -> None:
+        rows = sim.run(scenario, PAPER_SNAPSHOT_SEED, backend=args.backend)
+        written.append(write_table(rows, out / "epochs", args.tables))
+        written.append(save_figure(fg.snapshot_figure(rows), out / f"snapshot.{args.format}",
+                                   args.format))
+
+    writers = (_write_ensemble, _write_cold, _write_sweep)
+
+    def write(k: int, result) -> None:  # each experiment's files as soon as it is done
+        written.extend(writers[k](args, out, result))
+
     with _runner(args, scenario) as runner:
+        runner.alongside(snapshot)  # made here while the workers start on the chunks
         ens, cold, sweep = ex.reproduce(scenario, args.runs, args.seed,
-                                        _progress(args, "reproduce"), _options(args, out, runner))
-    written += _write_ensemble(args, out, ens)
-    written += _write_cold(args, out, cold)
-    written += _write_sweep(args, out, sweep)
+                                        _progress(args, "reproduce"), _options(args, out, runner),
+                                        on_result=write)
+    from .reproduce import paper_comparison
+
     comparison = paper_comparison(ens, cold, sweep)
     written.append(write_table(comparison, out / "paper_comparison", args.tables))
     if not args.quiet:
@@ -418,6 +427,8 @@ def cmd_spread(args, out: Path) -> list[Path]:
             raise UsageError(f"fg-refine spread: {exc}") from None
     if len(frames) < 2:
         raise UsageError("fg-refine spread: give at least two reproduce output directories")
+    from .reproduce import spread_table
+
     table = spread_table(frames)
     if not args.quiet:
         print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))

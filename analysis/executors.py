@@ -16,18 +16,21 @@ import logging
 import multiprocessing
 import os
 import pickle
+import sys
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-
-import pandas as pd
+from typing import TYPE_CHECKING
 
 import sim
 
 from .chunks import REDUCERS, Task, as_frame, compute, watch_parent
 from .io import OutputError, atomic_write
+
+if TYPE_CHECKING:  # pandas is imported where a table is made (analysis.chunks.as_frame)
+    import pandas as pd
 
 __all__ = ["Task", "EXECUTORS", "REDUCERS", "ExecutorError", "ChunkStore", "Runner",
            "run_tasks", "make_tasks", "compute", "DEFAULT_CHUNK_RUNS"]
@@ -87,6 +90,8 @@ class ChunkStore:
                 result = pickle.loads(raw[digest:])
             except Exception:  # written by another version: whatever unpickling raises
                 result = None
+        import pandas as pd
+
         if not isinstance(result, pd.DataFrame):
             path.unlink(missing_ok=True)
             return None
@@ -140,6 +145,7 @@ class Runner:
         self._pool = None
         self._client = None
         self._cluster = None
+        self._alongside: list[Callable[[], None]] = []
         if executor == "dask":  # fail early and clearly when Dask is missing or unreachable
             self._client, self._cluster = _dask_client(jobs, scheduler)
 
@@ -166,13 +172,31 @@ class Runner:
             self._cluster.close()
             self._cluster = None
 
+    def alongside(self, job: Callable[[], None]) -> None:
+        """Have the next :meth:`run` call ``job()`` in this process once the workers have their
+        first chunks, before this process takes chunks itself (serially: before the chunks).
+        For work of the command's own (a snapshot run and its figure) that then overlaps with
+        the workers' chunks instead of delaying them."""
+        self._alongside.append(job)
+
+    def _side_jobs(self) -> None:
+        jobs, self._alongside = self._alongside, []
+        for job in jobs:
+            job()
+
     def run(self, tasks: Sequence[Task],
             store: ChunkStore | Sequence[ChunkStore | None] | None = None,
-            progress: Callable[[int, int], None] | None = None) -> list[pd.DataFrame]:
+            progress: Callable[[int, int], None] | None = None,
+            groups: Sequence[int] | None = None,
+            on_group: Callable[[int, list], None] | None = None) -> list[pd.DataFrame]:
         """Compute every task (skipping those its store has), return results in task order.
 
         ``store``: one ChunkStore for all tasks, or one (or None) per task.
         ``progress(done_runs, total_runs)`` is called as chunks finish.
+        ``groups`` (a group id per task) and ``on_group(g, results)``: as soon as every task of
+        group g is done, ``on_group`` gets them (in task order), in this process's calling
+        thread, between its own chunks: an experiment's tables and figure are made while the
+        workers compute the next experiment's chunks.
         """
         stores = list(store) if isinstance(store, list | tuple) else [store] * len(tasks)
         results: list[pd.DataFrame | None] = [None] * len(tasks)
@@ -188,6 +212,10 @@ class Runner:
                 pending.append(k)
         if progress is not None and done_runs:
             progress(done_runs, total)
+        ready = _Groups(groups, len(tasks), on_group, results)
+        for k in range(len(tasks)):
+            if results[k] is not None:
+                ready.done(k)
 
         def finish(k: int, result: pd.DataFrame) -> None:
             nonlocal done_runs
@@ -197,43 +225,63 @@ class Runner:
             done_runs += len(tasks[k].seeds)
             if progress is not None:
                 progress(done_runs, total)
+            ready.done(k)
 
         if self.executor == "serial" or not pending:
+            self._side_jobs()
+            ready.call()
             for k in pending:
                 finish(k, as_frame(tasks[k], compute(tasks[k])))
+                ready.call()
         elif self.executor == "process":
-            self._run_process(tasks, pending, finish)
+            self._run_process(tasks, pending, finish, ready)
         else:
             from dask.distributed import as_completed
             futures = self._client.map(compute, [tasks[k] for k in pending], pure=False)
             index = {f.key: k for f, k in zip(futures, pending, strict=True)}
+            self._side_jobs()
             for fut in as_completed(futures):
                 k = index[fut.key]
                 finish(k, as_frame(tasks[k], fut.result()))
+                ready.call()
+        ready.call()
         return results  # type: ignore[return-value]
 
-    def _run_process(self, tasks, pending, finish) -> None:
-        """``jobs`` processes share the chunks: this one and jobs - 1 spawned workers. The
-        calling process computes too, so the work starts at once while the workers are still
-        starting (spawning and importing numpy and the simulator takes about 0.15 s).
-
-        Each worker is fed by a thread of this process that hands it one chunk at a time and
-        takes the next from the shared queue as soon as the result is back, so no chunk waits in
-        a worker's queue while this process runs out of work (the tail stays balanced to within
-        one chunk). The threads only wait on the pool; the GIL is theirs for microseconds.
-        """
-        queue = deque(pending)
+    def start(self) -> None:
+        """Start the process pool's workers now (a no-op for the other executors, or when they
+        run): a command calls this before work of its own (a snapshot run, a figure), so that
+        the workers are ready, or already computing, when the chunks come. Forked workers (the
+        Linux default: :func:`start_method`) begin at once with this process's modules."""
         workers = self.jobs - 1
-        if workers and self._pool is None:
+        if self.executor != "process" or not workers or self._pool is not None:
+            return
+        method = start_method()
+        if method == "spawn":
             # One BLAS thread per worker: the processes are the parallelism (as Dask's nannies
             # do). Spawned children read these at start; they are restored on close().
             for name in _BLAS_THREADS:
                 self._saved_env[name] = os.environ.get(name)
                 os.environ.setdefault(name, "1")
-            self._pool = ProcessPoolExecutor(max_workers=workers,
-                                             mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=watch_parent,
-                                             initargs=(os.getpid(),))
+        self._pool = ProcessPoolExecutor(max_workers=workers,
+                                         mp_context=multiprocessing.get_context(method),
+                                         initializer=watch_parent, initargs=(os.getpid(),))
+        for _ in range(workers):  # starts them (forked: from this thread, before any feeder)
+            self._pool.submit(int)
+
+    def _run_process(self, tasks, pending, finish, ready: _Groups) -> None:
+        """``jobs`` processes share the chunks: this one and jobs - 1 workers (:meth:`start`).
+        The calling process computes too, so the work starts at once while spawned workers are
+        still starting (spawning and importing numpy and the simulator takes about 0.15 s).
+
+        Each worker is fed by a thread of this process that hands it one chunk at a time and
+        takes the next from the shared queue as soon as the result is back (and hands it over
+        before it reduces the result, so the worker does not wait for that), so no chunk waits
+        in a worker's queue while this process runs out of work (the tail stays balanced to
+        within one chunk). The threads mostly wait on the pool.
+        """
+        queue = deque(pending)
+        workers = self.jobs - 1
+        self.start()
         lock = threading.Lock()
         errors: list[BaseException] = []
 
@@ -243,10 +291,15 @@ class Runner:
 
         def feed() -> None:
             try:
-                while (k := take()) is not None:
-                    result = self._pool.submit(compute, tasks[k]).result()
+                k = take()
+                future = None if k is None else self._pool.submit(compute, tasks[k])
+                while future is not None:
+                    result = future.result()
+                    nxt = take()  # the worker's next chunk goes out before this one is reduced
+                    future = None if nxt is None else self._pool.submit(compute, tasks[nxt])
                     with lock:
                         finish(k, as_frame(tasks[k], result))
+                    k = nxt
             except BaseException as exc:  # re-raised in the calling thread below
                 with lock:
                     errors.append(exc)
@@ -255,10 +308,15 @@ class Runner:
         for t in feeders:
             t.start()
         try:
+            self._side_jobs()
             while (k := take()) is not None:
+                ready.call()
                 result = as_frame(tasks[k], compute(tasks[k]))
                 with lock:
                     finish(k, result)
+            while any(t.is_alive() for t in feeders):  # groups that finish in the workers
+                ready.call()
+                ready.wait(0.05)
         except BaseException:
             with lock:
                 queue.clear()  # the feeders stop after their current chunk
@@ -270,10 +328,63 @@ class Runner:
             raise errors[0]
 
 
+class _Groups:
+    """Which groups of tasks are complete, and their ``on_group`` calls, made by the thread that
+    calls :meth:`call` (the feeders only mark tasks done)."""
+
+    def __init__(self, groups, n_tasks: int, on_group, results: list) -> None:
+        self.on_group, self.results = on_group, results
+        self.groups = list(groups) if groups is not None else [0] * n_tasks
+        if len(self.groups) != n_tasks:
+            raise ExecutorError(f"groups has {len(self.groups)} entries for {n_tasks} tasks")
+        self.left: dict[int, int] = {}
+        for g in self.groups:
+            self.left[g] = self.left.get(g, 0) + 1
+        self.complete: deque[int] = deque()
+        self.changed = threading.Condition()
+
+    def done(self, k: int) -> None:
+        with self.changed:
+            g = self.groups[k]
+            self.left[g] -= 1
+            if self.left[g] == 0:
+                self.complete.append(g)
+            self.changed.notify_all()
+
+    def wait(self, timeout_s: float) -> None:
+        with self.changed:
+            if not self.complete:
+                self.changed.wait(timeout_s)
+
+    def call(self) -> None:
+        while True:
+            with self.changed:
+                if not self.complete:
+                    return
+                g = self.complete.popleft()
+            if self.on_group is not None:
+                self.on_group(g, [r for r, h in zip(self.results, self.groups, strict=True)
+                                  if h == g])
+
+
+def start_method() -> str:
+    """How pool workers start: ``fork`` on Linux while this process runs no thread of its own
+    and has not loaded GTSAM (whose thread pool does not survive a fork), else ``spawn``. A
+    forked worker starts in milliseconds with the modules already imported here; a spawned one
+    imports numpy and the simulator first (about 0.15-0.2 s of CPU). Both compute the same
+    chunks, so the tables do not depend on it."""
+    if sys.platform.startswith("linux") and threading.active_count() == 1 \
+            and "gtsam" not in sys.modules:
+        return "fork"
+    return "spawn"
+
+
 def run_tasks(tasks: Sequence[Task], executor: str = "serial", jobs: int = 1,
               scheduler: str | None = None,
               store: ChunkStore | Sequence[ChunkStore | None] | None = None,
-              progress: Callable[[int, int], None] | None = None) -> list[pd.DataFrame]:
-    """Compute ``tasks`` with a Runner opened for just this call."""
+              progress: Callable[[int, int], None] | None = None,
+              groups: Sequence[int] | None = None,
+              on_group: Callable[[int, list], None] | None = None) -> list[pd.DataFrame]:
+    """Compute ``tasks`` with a Runner opened for just this call (:meth:`Runner.run`)."""
     with Runner(executor, jobs, scheduler) as runner:
-        return runner.run(tasks, store, progress)
+        return runner.run(tasks, store, progress, groups, on_group)

@@ -10,13 +10,12 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 import sim
 
-from . import metrics as m
 from .executors import DEFAULT_CHUNK_RUNS, ChunkStore, Runner, make_tasks, run_tasks
 
 __all__ = [
@@ -34,7 +33,21 @@ __all__ = [
     "DEFAULT_FRACTIONS",
 ]
 
+if TYPE_CHECKING:
+    import pandas as pd
+
 Progress = Callable[[int, int], None] | None
+
+
+def _tables():
+    """(pandas, analysis.metrics), imported when a result is assembled rather than when the work
+    is planned: a command's forked workers then start on their chunks before this process has
+    imported pandas."""
+    import pandas as pd
+
+    from . import metrics as m
+
+    return pd, m
 
 #: Malicious fractions of the published sweep.
 DEFAULT_FRACTIONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
@@ -45,8 +58,8 @@ class RunOptions:
     """How an experiment's runs are computed (none of it changes the numbers).
 
     backend : ``batch`` (vectorised, the default) or ``gtsam`` (one GTSAM graph per UAV).
-    executor, jobs, scheduler : ``serial``, ``process`` (``jobs`` processes: this one and a spawn
-        pool of jobs - 1 workers) or ``dask`` (``scheduler`` address, or a LocalCluster of
+    executor, jobs, scheduler : ``serial``, ``process`` (``jobs`` processes: this one and a pool
+        of jobs - 1 workers, forked on Linux, else spawned: analysis.executors.start_method) or ``dask`` (``scheduler`` address, or a LocalCluster of
         ``jobs`` workers).
     chunk_runs : runs per chunk of work.
     cache_dir : persist every finished chunk there (None: keep nothing); ``resume`` reuses the
@@ -81,9 +94,12 @@ class _Plan:
     assemble: Callable[[dict[str, pd.DataFrame]], object]
 
 
-def _execute(plans: Sequence[_Plan], options: RunOptions | None, progress: Progress) -> list:
-    """Run the chunks of every plan in one go (so a pool stays busy across experiments), then
-    assemble each plan's result."""
+def _execute(plans: Sequence[_Plan], options: RunOptions | None, progress: Progress,
+             on_result: Callable[[int, object], None] | None = None) -> list:
+    """Run the chunks of every plan in one go (so a pool stays busy across experiments) and
+    assemble each plan's result as soon as its chunks are in; ``on_result(k, result)`` is then
+    called with plan k's result (the CLI writes its tables and figure while the next plans'
+    chunks are computed). Returns the results in plan order."""
     options = options or RunOptions()
     for plan in plans:
         for _, scenario in plan.parts:
@@ -97,19 +113,24 @@ def _execute(plans: Sequence[_Plan], options: RunOptions | None, progress: Progr
             tasks += made
             owner += [k] * len(made)
             stores += [store] * len(made)
-    if options.runner is None:
-        results = run_tasks(tasks, options.executor, options.jobs, options.scheduler, stores,
-                            progress)
-    else:
-        results = options.runner.run(tasks, stores, progress)
-    out = []
-    for k, plan in enumerate(plans):
+    out: list = [None] * len(plans)
+
+    def assemble(k: int, results: list) -> None:
+        pd, _ = _tables()
         parts: dict[str, list[pd.DataFrame]] = {}
-        for task, res, o in zip(tasks, results, owner, strict=True):
-            if o == k:
-                parts.setdefault(task.tag, []).append(res)
-        out.append(plan.assemble({tag: pd.concat(frames, ignore_index=True)
-                                  for tag, frames in parts.items()}))
+        for task, res in zip((t for t, o in zip(tasks, owner, strict=True) if o == k), results,
+                             strict=True):
+            parts.setdefault(task.tag, []).append(res)
+        out[k] = plans[k].assemble({tag: pd.concat(frames, ignore_index=True)
+                                    for tag, frames in parts.items()})
+        if on_result is not None:
+            on_result(k, out[k])
+
+    if options.runner is None:
+        run_tasks(tasks, options.executor, options.jobs, options.scheduler, stores, progress,
+                  owner, assemble)
+    else:
+        options.runner.run(tasks, stores, progress, owner, assemble)
     return out
 
 
@@ -182,6 +203,7 @@ def _ensemble_plan(scenario: sim.Scenario | None, runs: int, seed: int) -> _Plan
     seeds = run_seeds(seed, runs)
 
     def assemble(parts: dict[str, pd.DataFrame]) -> EnsembleResult:
+        _, m = _tables()
         per_run = parts["ensemble"]
         per_run.insert(1, "seed", [seeds[r] for r in per_run["run"]])
         epochs = m.per_epoch_band(per_run, {"local_err": "local", "refined_err": "refined"})
@@ -254,6 +276,7 @@ def _cold_start_plan(scenario, runs, seed, cohort_size=4, cold_epochs=10,
 
 def _cold_start_tables(per_epoch: pd.DataFrame, seeds: list[int], cold_epochs: int,
                        recovery_threshold_m: float, recovery_hold: int) -> ColdStartResult:
+    pd, m = _tables()
     last = int(per_epoch["epoch"].max())
     cols = ("baseline_err", "refined_err")
     cold = m.window_means(per_epoch, 0, cold_epochs - 1, cols)
@@ -353,6 +376,7 @@ def _sweep_plan(scenario, runs, seed, fractions) -> _Plan:
              for f in fracs for arm in arms]
 
     def assemble(finals: dict[str, pd.DataFrame]) -> SweepResult:
+        pd, m = _tables()
         records = []
         for f in fracs:
             for arm in arms:
@@ -379,11 +403,14 @@ def malicious_sweep(scenario: sim.Scenario | None = None, runs: int = 100, seed:
 
 
 def reproduce(scenario: sim.Scenario | None = None, runs: int = 100, seed: int = 0,
-              progress: Progress = None, options: RunOptions | None = None
+              progress: Progress = None, options: RunOptions | None = None,
+              on_result: Callable[[int, object], None] | None = None
               ) -> tuple[EnsembleResult, ColdStartResult, SweepResult]:
     """The three experiments with their published settings, their chunks run together (a pool
-    stays busy across all of them); the same results as calling the three one by one."""
+    stays busy across all of them); the same results as calling the three one by one.
+    ``on_result(k, result)``, if given, gets experiment k (0 ensemble, 1 cold start, 2 sweep)
+    as soon as its chunks are in, while the later ones are still computed."""
     plans = [_ensemble_plan(scenario, runs, seed), _cold_start_plan(scenario, runs, seed),
              _sweep_plan(scenario, runs, seed, DEFAULT_FRACTIONS)]
-    ens, cold, sweep = _execute(plans, options, progress)
+    ens, cold, sweep = _execute(plans, options, progress, on_result)
     return ens, cold, sweep

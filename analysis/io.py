@@ -6,8 +6,10 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
+if TYPE_CHECKING:  # pandas is imported where a table is read (a command's start stays light)
+    import pandas as pd
 
 __all__ = ["OutputError", "prepare_out_dir", "atomic_write", "write_csv", "write_table",
            "read_table", "TABLE_FORMATS", "save_figure"]
@@ -100,6 +102,8 @@ def write_table(frame: pd.DataFrame, stem: str | Path, fmt: str = "csv") -> Path
 def read_table(stem: str | Path) -> pd.DataFrame:
     """Read ``stem.csv`` or ``stem.parquet`` (whichever exists; a path with its suffix works
     too); OutputError when neither can be read."""
+    import pandas as pd
+
     stem = Path(stem)
     candidates = [stem] if stem.suffix in (".csv", ".parquet") else \
         [stem.with_name(f"{stem.name}.{fmt}") for fmt in TABLE_FORMATS]

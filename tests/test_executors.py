@@ -215,3 +215,45 @@ def test_chunk_tables_equal_the_reductions_of_the_rows(reducer):
     pd.testing.assert_frame_equal(got, want, check_exact=True)
     with pytest.raises(sim.ScenarioError, match="reducer"):
         chunks.compute(chunks.Task("t", scenario.to_dict(), (1,), 0, "batch", "median"))
+
+
+@pytest.mark.parametrize("executor", ["serial", "process"])
+def test_groups_are_handed_over_as_they_complete_and_side_jobs_run_first(executor):
+    import threading
+
+    seeds = an.run_seeds(5, 6)
+    tasks = make_tasks("a", FAST, seeds[:4], "batch", "final", chunk_runs=2) + \
+        make_tasks("b", FAST, seeds[4:], "batch", "final", chunk_runs=2)
+    events = []
+    with Runner(executor, jobs=2) as runner:
+        runner.alongside(lambda: events.append(("side", threading.get_ident())))
+        results = runner.run(tasks, groups=[0, 0, 1], on_group=lambda g, res: events.append(
+            (g, threading.get_ident(), [len(r) for r in res])))
+        runner.run(tasks[:1])  # a side job runs once, with the run it was given to
+    me = threading.get_ident()
+    assert events[0] == ("side", me)
+    assert sorted(events[1:]) == [(0, me, [2, 2]), (1, me, [2])]
+    for got, want in zip(results, run_tasks(tasks), strict=True):
+        pd.testing.assert_frame_equal(got, want, check_exact=True)
+    with pytest.raises(ExecutorError, match="groups has 2 entries for 3 tasks"):
+        Runner().run(tasks, groups=[0, 1])
+
+
+def test_workers_fork_on_linux_unless_a_thread_runs_or_gtsam_is_loaded():
+    code = ("import sys, threading, analysis.executors as e; a = e.start_method(); "
+            "go = threading.Event(); t = threading.Thread(target=go.wait); t.start(); "
+            "b = e.start_method(); go.set(); t.join(); "
+            "import gtsam; c = e.start_method(); print(a, b, c)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    want = "fork spawn spawn" if sys.platform.startswith("linux") else "spawn spawn spawn"
+    assert out.stdout.strip() == want
+
+
+def test_a_command_starts_without_pandas():
+    # the process pool's workers fork from the command before pandas is imported
+    code = ("import sys, analysis.commands, analysis.experiments, analysis.executors; "
+            "print([m for m in ('pandas', 'matplotlib') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
