@@ -59,8 +59,8 @@ class RunOptions:
 
     backend : ``batch`` (vectorised, the default) or ``gtsam`` (one GTSAM graph per UAV).
     executor, jobs, scheduler : ``serial``, ``process`` (``jobs`` processes: this one and a pool
-        of jobs - 1 workers, forked on Linux, else spawned: analysis.executors.start_method) or ``dask`` (``scheduler`` address, or a LocalCluster of
-        ``jobs`` workers).
+        of jobs - 1 workers, forked on Linux, else spawned: analysis.executors.start_method) or
+        ``dask`` (``scheduler`` address, or a LocalCluster of ``jobs`` workers).
     chunk_runs : runs per chunk of work.
     cache_dir : persist every finished chunk there (None: keep nothing); ``resume`` reuses the
         chunks found there instead of starting afresh.

@@ -65,18 +65,42 @@ class _Attack:
 
     #: Whether ``ranges`` changes anything (the run loop skips it otherwise).
     tampers_ranges = False
+    #: Whether :meth:`noise` and :meth:`drawn` stand for :meth:`broadcast` (all epochs' draws
+    #: made at the run's start, every run's broadcasts at once).
+    predraws = False
 
     def ranges(self, epoch: int, measured: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Ranges (metres) honest UAVs measure to malicious ones, given the untampered ones."""
         return measured
+
+    def noise(self, rng: np.random.Generator, epochs: int, n: int) -> np.ndarray:
+        """All of a run's broadcast draws at once, (epochs, n, 3), for an attack that
+        ``predraws``: every epoch draws one such (n, 3) block from ``rng`` and nothing else, and
+        numpy's generators give the same numbers drawn at once as block by block. The others
+        are asked epoch by epoch (:meth:`broadcast`)."""
+        raise NotImplementedError
+
+    def drawn(self, truth: np.ndarray, noise: np.ndarray):
+        """The broadcasts of :meth:`broadcast` from truth (..., n, 3) and that epoch's block of
+        :meth:`noise`, for any leading shape (all runs at once): (positions, covariances or
+        None)."""
+        raise NotImplementedError
 
 
 @dataclass
 class Spoofing(_Attack):
     box_m: float = 20.0
 
+    predraws = True
+
     def broadcast(self, epoch, truth, malicious, rng):
-        return truth + rng.uniform(-self.box_m, self.box_m, truth.shape), None
+        return self.drawn(truth, rng.uniform(-self.box_m, self.box_m, truth.shape))
+
+    def noise(self, rng, epochs, n):
+        return rng.uniform(-self.box_m, self.box_m, (epochs, n, 3))
+
+    def drawn(self, truth, noise):
+        return truth + noise, None
 
 
 @dataclass
@@ -84,9 +108,17 @@ class CovarianceLie(_Attack):
     box_m: float = 20.0
     claimed_sigma_m: float = 0.05
 
+    predraws = True
+
     def broadcast(self, epoch, truth, malicious, rng):
-        pos = truth + rng.uniform(-self.box_m, self.box_m, truth.shape)
-        return pos, _isotropic(self.claimed_sigma_m, truth.shape[0])
+        return self.drawn(truth, rng.uniform(-self.box_m, self.box_m, truth.shape))
+
+    def noise(self, rng, epochs, n):
+        return rng.uniform(-self.box_m, self.box_m, (epochs, n, 3))
+
+    def drawn(self, truth, noise):
+        cov = np.broadcast_to(self.claimed_sigma_m**2 * np.eye(3), truth.shape + (3,)).copy()
+        return truth + noise, cov
 
 
 @dataclass
@@ -95,11 +127,19 @@ class RangeBias(_Attack):
     report_sigma_m: float = 1.0
 
     tampers_ranges = True
+    predraws = True
 
     def broadcast(self, epoch, truth, malicious, rng):
         return _honest_report(truth, self.report_sigma_m, rng)
 
-    def ranges(self, epoch, measured, rng):
+    def noise(self, rng, epochs, n):  # _honest_report's draws, all epochs at once
+        return rng.normal(0.0, self.report_sigma_m, (epochs, n, 3))
+
+    def drawn(self, truth, noise):
+        cov = np.broadcast_to(self.report_sigma_m**2 * np.eye(3), truth.shape + (3,)).copy()
+        return truth + noise, cov
+
+    def ranges(self, epoch, measured, rng):  # no draws: the same for all runs at once
         return np.maximum(measured + self.bias_m, 0.0)
 
 

@@ -28,6 +28,9 @@ from .world import (
 
 __all__ = ["SimWorld", "Epoch", "Messages", "cov_diag", "motion_rms_mps", "MOTION_STAT_RUNS"]
 
+#: The most bytes of attack draws made at a chunk's start (beyond: drawn epoch by epoch).
+ATTACK_NOISE_BYTES = 64 * 2**20
+
 #: Runs of truth motion behind :func:`motion_rms_mps`, on seeds of their own (drawn from
 #: MOTION_STAT_ENTROPY, apart from every experiment's run_seeds).
 MOTION_STAT_RUNS = 200
@@ -163,6 +166,9 @@ class SimWorld:
         self.vel_noise = np.stack([d.velocity_noise for d in draws]) \
             if fx.velocity_sigma_mps > 0 else None
         self.baseline = self.initial.copy()
+        #: (R, T, N, 3) every run's broadcast draws of the attack, when it draws one block an
+        #: epoch and they fit in ATTACK_NOISE_BYTES (else None: drawn epoch by epoch)
+        self.attack_noise = self._attack_noise()
         #: (R, N, 3) the coordinates the last step mirrored at a wall (never for a recording)
         self.reflected = np.zeros((self.r_count, self.n, 3), dtype=bool)
 
@@ -242,10 +248,26 @@ class SimWorld:
                                       None if nlos_excess is None else nlos_excess[sl])
         return out
 
+    def _attack_noise(self) -> np.ndarray | None:
+        w = self.scenario.world
+        if not self.attacks[0].predraws or \
+                self.r_count * w.epochs * self.n * 3 * 8 > ATTACK_NOISE_BYTES:
+            return None
+        return np.stack([a.noise(d.rng["adversary_noise"], w.epochs, self.n)
+                         for a, d in zip(self.attacks, self.draws, strict=True)])
+
     def _attack(self, t: int, run_of, j, noisy):
         """The attackers' broadcasts (positions, covariances or None, which runs report one)
         and their tampering with the ranges measured to them (in place)."""
         r_count, n = self.r_count, self.n
+        if self.attack_noise is not None:  # every run at once, from the draws made at start
+            attack = self.attacks[0]
+            spoof_pos, spoof_cov = attack.drawn(self.pos, self.attack_noise[:, t])
+            if attack.tampers_ranges:
+                hit = np.flatnonzero(self.malicious[run_of, j])
+                noisy[hit] = attack.ranges(t, noisy[hit], None)
+            bounds = np.concatenate([[0], np.cumsum(np.bincount(run_of, minlength=r_count))])
+            return spoof_pos, spoof_cov, np.full(r_count, spoof_cov is not None), bounds
         spoof_pos = np.empty((r_count, n, 3))
         spoof_cov = None
         has_cov = np.zeros(r_count, dtype=bool)

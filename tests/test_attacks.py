@@ -137,3 +137,21 @@ def test_own_fix_attacks_move_or_jam_the_victims_fixes():
     assert hit.any() and not rows.fix_available[hit].any()
     assert rows.fix_available[~hit].all()
     assert (rows.refined_err[hit].notna()).all()          # the node carries on without a fix
+
+
+@pytest.mark.parametrize("attack", ["spoofing", "covariance-lie", "range-enlarge"])
+def test_draws_made_at_the_start_give_the_epoch_by_epoch_broadcasts(attack):
+    # second path: broadcast() each epoch from a generator of the same seed
+    config = sim.Scenario.paper().with_(adversary={"attack": attack}).adversary
+    made, stepped = sim.make_attack(config), sim.make_attack(config)
+    assert made.predraws
+    truth = np.random.default_rng(1).uniform(0, 50, (4, 10, 3))  # 4 epochs x 10 UAVs
+    noise = made.noise(np.random.default_rng(9), 4, 10)
+    all_pos, all_cov = made.drawn(truth, noise)
+    rng = np.random.default_rng(9)
+    for t in range(4):
+        pos, cov = stepped.broadcast(t, truth[t], np.ones(10, dtype=bool), rng)
+        assert (pos == all_pos[t]).all()
+        assert (cov is None) == (all_cov is None)
+        if cov is not None:
+            assert (cov == all_cov[t]).all()
