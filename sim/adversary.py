@@ -104,17 +104,10 @@ class Spoofing(_Attack):
 
 
 @dataclass
-class CovarianceLie(_Attack):
-    box_m: float = 20.0
+class CovarianceLie(Spoofing):
+    """Spoofing's positions, claiming a covariance."""
+
     claimed_sigma_m: float = 0.05
-
-    predraws = True
-
-    def broadcast(self, epoch, truth, malicious, rng):
-        return self.drawn(truth, rng.uniform(-self.box_m, self.box_m, truth.shape))
-
-    def noise(self, rng, epochs, n):
-        return rng.uniform(-self.box_m, self.box_m, (epochs, n, 3))
 
     def drawn(self, truth, noise):
         cov = np.broadcast_to(self.claimed_sigma_m**2 * np.eye(3), truth.shape + (3,)).copy()
