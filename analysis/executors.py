@@ -248,10 +248,10 @@ class Runner:
         return results  # type: ignore[return-value]
 
     def start(self) -> None:
-        """Start the process pool's workers now (a no-op for the other executors, or when they
-        run): a command calls this before work of its own (a snapshot run, a figure), so that
-        the workers are ready, or already computing, when the chunks come. Forked workers (the
-        Linux default: :func:`start_method`) begin at once with this process's modules."""
+        """Start the process pool's workers (a no-op for the other executors, or when they
+        run). :meth:`run` calls it before it hands out the first chunks; a forked worker (the
+        Linux default, :func:`start_method`) then begins at once with this process's modules,
+        before anything the command imports later (pandas, matplotlib)."""
         workers = self.jobs - 1
         if self.executor != "process" or not workers or self._pool is not None:
             return

@@ -31,9 +31,10 @@ DENSE_DISCOVERY_MAX = 200
 
 
 def streams(seed: int) -> dict[str, np.random.Generator]:
-    """One generator per component, spawned from ``SeedSequence(seed)`` (each made when it is
-    first read)."""
-    return _Streams(seed)
+    """One generator per component, spawned from ``SeedSequence(seed)`` (a run makes each
+    only when it first reads it: :class:`_Streams`)."""
+    lazy = _Streams(seed)
+    return {name: lazy[name] for name in STREAMS}
 
 
 def reflect(p: np.ndarray, v: np.ndarray, box_m: float) -> None:

@@ -285,11 +285,13 @@ def test_correlated_fix_errors_in_the_run():
 
 def test_streams_made_on_demand_are_the_spawned_children():
     # second path: numpy's own SeedSequence.spawn, every stream made up front
-    from sim.world import STREAMS
+    from sim.world import STREAMS, _Streams
 
     for seed in (0, 7, 2**40 + 3):
         children = np.random.SeedSequence(seed).spawn(len(STREAMS))
-        lazy = sim.streams(seed)
+        assert list(sim.streams(seed)) == list(STREAMS)
+        lazy = _Streams(seed)
+        assert len(lazy) == 0  # nothing made before it is read
         for name in reversed(STREAMS):  # the order they are first read in does not matter
             want = np.random.default_rng(children[STREAMS.index(name)]).random(4)
             assert (lazy[name].random(4) == want).all(), name
