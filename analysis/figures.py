@@ -113,8 +113,9 @@ def plot_recovery(ax, runs_df: pd.DataFrame) -> None:
     for col, color, label in cols:
         values = runs_df[col].to_numpy()
         never = int(np.isnan(values).sum())
+        # one filled outline per series, not a patch per bin (the same picture, drawn faster)
         ax.hist(values[np.isfinite(values)], bins=bins, color=color, alpha=0.5,
-                label=f"{label} (never: {never})")
+                histtype="stepfilled", label=f"{label} (never: {never})")
     ax.set_xlabel("recovery epoch")
     ax.set_ylabel("runs")
     ax.legend(fontsize=8)
