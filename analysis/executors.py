@@ -372,7 +372,9 @@ def start_method() -> str:
     and has not loaded GTSAM (whose thread pool does not survive a fork), else ``spawn``. A
     forked worker starts in milliseconds with the modules already imported here; a spawned one
     imports numpy and the simulator first (about 0.15-0.2 s of CPU). Both compute the same
-    chunks, so the tables do not depend on it."""
+    chunks, so the tables do not depend on it. (numpy's OpenBLAS keeps a thread of its own,
+    which survives a fork through OpenBLAS's fork handlers; Python 3.12 and later count it and
+    issue a DeprecationWarning, hidden by default.)"""
     if sys.platform.startswith("linux") and threading.active_count() == 1 \
             and "gtsam" not in sys.modules:
         return "fork"
