@@ -169,6 +169,44 @@ def _add_experiments(sub, common, many) -> None:
     p.add_argument("--presets", default="paper,default",
                    help="comma-separated presets (default paper,default)")
     p.set_defaults(handler=cmd_own_fix)
+    _add_witness_bound(sub)
+
+
+def _levels(text: str) -> list[float]:
+    """An argparse type: comma-separated levels in (0, 1)."""
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        values = []
+    if not values or any(not 0.0 < v < 1.0 for v in values):
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated levels in (0, 1) like 1e-2,1e-3, got {text!r}")
+    return values
+
+
+def _add_witness_bound(sub) -> None:
+    """The perfect-witness detection yardstick (analysis.witness_bound): it runs in this process
+    and draws no figure, so it takes none of the experiments' executor, backend, preset or
+    figure options."""
+    from .witness_bound import ATTACKS
+
+    p = sub.add_parser("witness-bound", help="how soon a node with perfect witnesses could "
+                       "catch its own spoofed fix: witness_bound.csv")
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="scenario TOML; keys left out take the published values")
+    p.add_argument("--attack", choices=tuple(ATTACKS), default="gnss-drift",
+                   help="the attack on the victims' own fixes (default gnss-drift)")
+    p.add_argument("--fractions", type=_fractions, default=[0.2, 0.3],
+                   help="victim fractions, each in (0, 1) (default 0.2,0.3)")
+    p.add_argument("--alphas", type=_levels, default=[1e-2, 1e-3, 1e-5],
+                   help="false-alarm levels of the test (default 1e-2,1e-3,1e-5)")
+    p.add_argument("--runs", type=_positive_int, default=100, help="runs (default 100)")
+    p.add_argument("--seed", type=_seed, default=1, help="master seed (default 1)")
+    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                   help="output directory, created if missing (default: results)")
+    p.add_argument("--quiet", action="store_true", help="do not print the table")
+    _tables_option(p)
+    p.set_defaults(handler=cmd_witness_bound)
 
 
 def _add_replay(sub) -> None:
@@ -389,6 +427,20 @@ def cmd_own_fix(args, out: Path) -> list[Path]:
     written.append(save_figure(fg.own_fix_figure(result.epochs), out / f"own_fix.{args.format}",
                                args.format))
     return written
+
+
+def cmd_witness_bound(args, out: Path) -> list[Path]:
+    from .witness_bound import perfect_witness_detection
+
+    base = sim.Scenario.load(args.config) if args.config else sim.Scenario.paper()
+    if 0.0 in args.fractions:
+        raise UsageError("fg-refine witness-bound: --fractions must be above 0 (victims are "
+                         "what it tests)")
+    table = perfect_witness_detection(base, args.attack, args.fractions, args.runs, args.seed,
+                                      args.alphas)
+    if not args.quiet:
+        print(table.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    return [write_table(table, out / "witness_bound", args.tables)]
 
 
 def _write_replay(args, out: Path, result) -> list[Path]:

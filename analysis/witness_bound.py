@@ -146,37 +146,45 @@ def _statistics(scenario: sim.Scenario, seeds: list[int], onset: int, ramp: bool
 
 
 def perfect_witness_detection(base: sim.Scenario | None = None, attack: str = "gnss-drift",
-                              fraction: float = 0.3, runs: int = 100, seed: int = 1,
-                              alphas: Sequence[float] = (1e-2, 1e-3, 1e-5)) -> pd.DataFrame:
-    """The module docstring's detector on ``runs`` runs of ``attack`` at victim ``fraction``.
-    One row per alpha: ``detected_pct`` (victims whose T crossed the limit from the onset to the
-    last epoch), ``detection_delay_median_epochs`` (over the detected, as in
+                              fractions: Sequence[float] = (0.2, 0.3), runs: int = 100,
+                              seed: int = 1, alphas: Sequence[float] = (1e-2, 1e-3, 1e-5)
+                              ) -> pd.DataFrame:
+    """The module docstring's detector on ``runs`` runs of ``attack`` at each victim fraction.
+    One row per fraction and alpha: ``detected_pct`` (victims whose T crossed the limit from the
+    onset to the last epoch), ``detection_delay_median_epochs`` (over the detected, as in
     own_fix_sweep.csv), ``detected_within_5_pct``, ``bystander_over_limit_pct`` (the other
     UAVs' tests above the limit: the false alarms), ``ranges_per_epoch`` and ``victims``."""
     if attack not in ATTACKS:
         raise sim.ScenarioError(f"attack must be one of {', '.join(ATTACKS)}, got {attack!r}")
-    if not 0.0 < fraction < 1.0:
-        raise sim.ScenarioError(f"fraction must be in (0, 1), got {fraction!r}")
+    fractions = list(fractions)
+    if not fractions or len(set(fractions)) != len(fractions) or \
+            not all(0.0 < f < 1.0 for f in fractions):
+        raise sim.ScenarioError("fractions must be distinct victim fractions in (0, 1), got "
+                                f"{fractions!r}")
     if not alphas or not all(0.0 < a < 1.0 for a in alphas):
         raise sim.ScenarioError(f"alphas must be levels in (0, 1), got {alphas!r}")
     base = base or sim.Scenario.paper()
-    scenario = base.with_(adversary={"attack": attack, "fraction": fraction})
-    stats, victim, per_epoch = _statistics(scenario, run_seeds(seed, runs), ATTACKS[attack],
-                                           attack != "gnss-jump")
-    n_victims = int(victim.sum())
     rows = []
-    for alpha in alphas:
-        over = stats > chi2_quantile(1.0 - alpha, 2)
-        crossed = over.any(axis=1)  # (R, N)
-        delay = np.argmax(over, axis=1)
-        detected = crossed & victim
-        delays = delay[detected]
-        bystanders = ~victim
-        rows.append((attack, fraction, alpha, 100.0 * detected.sum() / max(n_victims, 1),
-                     float(np.median(delays)) if delays.size else np.nan,
-                     100.0 * float((delays <= 5).sum()) / max(n_victims, 1),
-                     100.0 * float(over.transpose(0, 2, 1)[bystanders].mean()), per_epoch,
-                     n_victims))
+    for fraction in fractions:
+        scenario = base.with_(adversary={"attack": attack, "fraction": fraction})
+        stats, victim, per_epoch = _statistics(scenario, run_seeds(seed, runs), ATTACKS[attack],
+                                               attack != "gnss-jump")
+        rows += [(attack, fraction, alpha, *_detection(stats, victim, alpha), per_epoch,
+                  int(victim.sum())) for alpha in alphas]
     return pd.DataFrame(rows, columns=[
         "attack", "fraction", "alpha", "detected_pct", "detection_delay_median_epochs",
         "detected_within_5_pct", "bystander_over_limit_pct", "ranges_per_epoch", "victims"])
+
+
+def _detection(stats: np.ndarray, victim: np.ndarray, alpha: float):
+    """(detected %, median delay, detected within 5 epochs %, bystanders' tests over the limit
+    %) of T (R, epochs from the onset, N) at level alpha."""
+    over = stats > chi2_quantile(1.0 - alpha, 2)
+    delay = np.argmax(over, axis=1)
+    detected = over.any(axis=1) & victim
+    delays = delay[detected]
+    n_victims = max(int(victim.sum()), 1)
+    return (100.0 * detected.sum() / n_victims,
+            float(np.median(delays)) if delays.size else np.nan,
+            100.0 * float((delays <= 5).sum()) / n_victims,
+            100.0 * float(over.transpose(0, 2, 1)[~victim].mean()))

@@ -31,7 +31,8 @@ def test_the_scalar_update_is_the_kalman_update():
 
 def test_a_fast_drift_is_caught_at_once_and_honest_fixes_rarely():
     fast = sim.Scenario.paper().with_(adversary={"drift_mps": 20.0})
-    [row] = perfect_witness_detection(fast, runs=10, seed=3, alphas=(1e-2,)).to_dict("records")
+    [row] = perfect_witness_detection(fast, fractions=(0.3,), runs=10, seed=3,
+                                      alphas=(1e-2,)).to_dict("records")
     assert row["victims"] == 30 and row["detected_pct"] == 100.0
     assert row["detection_delay_median_epochs"] == 0.0
     # honest fixes: about alpha (the walls and the speed limit are outside the filter's model)
@@ -39,20 +40,54 @@ def test_a_fast_drift_is_caught_at_once_and_honest_fixes_rarely():
 
 
 def test_a_slow_drift_takes_longer_than_a_fast_one():
-    slow = perfect_witness_detection(runs=10, seed=3, alphas=(1e-3,))
+    slow = perfect_witness_detection(fractions=(0.3,), runs=10, seed=3, alphas=(1e-3,))
     fast = perfect_witness_detection(sim.Scenario.paper().with_(adversary={"drift_mps": 3.0}),
-                                     runs=10, seed=3, alphas=(1e-3,))
+                                     fractions=(0.3,), runs=10, seed=3, alphas=(1e-3,))
     assert slow["detection_delay_median_epochs"].iloc[0] > \
         fast["detection_delay_median_epochs"].iloc[0]
 
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"attack": "gnss-denied"}, "attack must be one of"),
-    ({"fraction": 0.0}, "fraction must be in"),
-    ({"fraction": 1.0}, "fraction must be in"),
+    ({"fractions": (0.0,)}, "fractions must be distinct"),
+    ({"fractions": (0.3, 1.0)}, "fractions must be distinct"),
+    ({"fractions": (0.3, 0.3)}, "fractions must be distinct"),
+    ({"fractions": ()}, "fractions must be distinct"),
     ({"alphas": ()}, "alphas must be levels"),
     ({"alphas": (0.5, 1.0)}, "alphas must be levels"),
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(sim.ScenarioError, match=match):
         perfect_witness_detection(runs=2, **kwargs)
+
+
+def fg(*args):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "analysis", *args], capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_the_cli_writes_the_library_table(tmp_path):
+    import pandas as pd
+
+    res = fg("witness-bound", "--fractions", "0.3", "--alphas", "1e-2,1e-3", "--runs", "6",
+             "--seed", "4", "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    got = pd.read_csv(tmp_path / "witness_bound.csv")
+    want = perfect_witness_detection(fractions=(0.3,), runs=6, seed=4, alphas=(1e-2, 1e-3))
+    pd.testing.assert_frame_equal(got, want, check_exact=False, rtol=1e-12)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--fractions", "0,0.2"], "fg-refine witness-bound: --fractions must be above 0"),
+    (["--alphas", "0.5,2"], "argument --alphas: expected comma-separated levels in (0, 1)"),
+    (["--attack", "gnss-denied"], "argument --attack: invalid choice: 'gnss-denied'"),
+    (["--executor", "serial"], "unrecognized arguments: --executor serial"),
+])
+def test_the_cli_refuses_bad_input_in_one_line(tmp_path, args, message):
+    res = fg("witness-bound", *args, "--out", str(tmp_path))
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and message in res.stderr
+    assert not (tmp_path / "witness_bound.csv").exists()
