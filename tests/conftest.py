@@ -1,6 +1,9 @@
-"""Shared helpers for the tests: seeded random per-UAV problems."""
+"""Shared helpers for the tests: seeded random per-UAV problems; the CLI as a user runs it."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -58,3 +61,10 @@ def degenerate_problems(weak_variance_m2: float):
     collinear = [fr.Neighbour(k, [10.0 + 3 * k, 10.0, 10.0], 3.0 * k + 0.1, 0.3)
                  for k in range(1, 5)]
     return [(prior, coincident), (weak, collinear), (prior, [])]
+
+
+def fg_cli(*args: str) -> subprocess.CompletedProcess:
+    """``python -m analysis ARGS`` in a subprocess (what ``fg-refine ARGS`` runs), its output
+    captured."""
+    return subprocess.run([sys.executable, "-m", "analysis", *args], capture_output=True,
+                          text=True, timeout=600)

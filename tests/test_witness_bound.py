@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import sim
 from analysis.witness_bound import _update, perfect_witness_detection
+from tests.conftest import fg_cli
 
 
 def test_the_scalar_update_is_the_kalman_update():
@@ -61,18 +63,8 @@ def test_bad_arguments(kwargs, match):
         perfect_witness_detection(runs=2, **kwargs)
 
 
-def fg(*args):
-    import subprocess
-    import sys
-
-    return subprocess.run([sys.executable, "-m", "analysis", *args], capture_output=True,
-                          text=True, timeout=600)
-
-
 def test_the_cli_writes_the_library_table(tmp_path):
-    import pandas as pd
-
-    res = fg("witness-bound", "--fractions", "0.3", "--alphas", "1e-2,1e-3", "--runs", "6",
+    res = fg_cli("witness-bound", "--fractions", "0.3", "--alphas", "1e-2,1e-3", "--runs", "6",
              "--seed", "4", "--out", str(tmp_path), "--quiet")
     assert res.returncode == 0, res.stderr
     got = pd.read_csv(tmp_path / "witness_bound.csv")
@@ -87,7 +79,7 @@ def test_the_cli_writes_the_library_table(tmp_path):
     (["--executor", "serial"], "unrecognized arguments: --executor serial"),
 ])
 def test_the_cli_refuses_bad_input_in_one_line(tmp_path, args, message):
-    res = fg("witness-bound", *args, "--out", str(tmp_path))
+    res = fg_cli("witness-bound", *args, "--out", str(tmp_path))
     assert res.returncode == 2
     assert len(res.stderr.strip().splitlines()) == 1 and message in res.stderr
     assert not (tmp_path / "witness_bound.csv").exists()
