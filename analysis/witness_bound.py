@@ -46,7 +46,8 @@ ATTACKS = {"gnss-drift": DRIFT_ONSET_EPOCH, "gnss-regional": DRIFT_ONSET_EPOCH,
 
 def _world(scenario: sim.Scenario, seeds: list[int]):
     """(truth (R, T, N, 3), fix (R, T, N, 3) NaN where missing, attacked (R, T, N), fix
-    covariances (R, N, 3, 3), the received messages as a table)."""
+    covariances (R, N, 3, 3), the states before epoch 0 (R, N, 3), the received messages as a
+    table)."""
     messages: list = []
     rows = sim.run_many_lockstep(scenario, seeds, messages=messages, cramer_rao=False)
     w = scenario.world
@@ -56,12 +57,14 @@ def _world(scenario: sim.Scenario, seeds: list[int]):
     def xyz(prefix: str) -> np.ndarray:
         return np.stack([rows[f"{prefix}_{c}"].to_numpy().reshape(shape) for c in "xyz"], -1)
 
-    scale = np.stack([RunDraws(scenario, s).scale for s in seeds])
+    draws = [RunDraws(scenario, s) for s in seeds]
+    scale = np.stack([d.scale for d in draws])
     vertical = scenario.fixes.vertical_factor
     cov = (scale[..., None] * np.array([1.0, 1.0, vertical])) ** 2
     cov = cov[..., None] * np.eye(3)
     attacked = rows["own_fix_attacked"].to_numpy().reshape(shape)
-    return xyz("truth"), xyz("local"), attacked, cov, pd.DataFrame(messages)
+    initial = np.stack([d.initial for d in draws])
+    return xyz("truth"), xyz("local"), attacked, cov, initial, pd.DataFrame(messages)
 
 
 def _padded_ranges(msgs: pd.DataFrame, truth: np.ndarray):
@@ -101,13 +104,12 @@ def _statistics(scenario: sim.Scenario, seeds: list[int], onset: int, ramp: bool
     epoch."""
     from sim.run import platform_accel_sigma
 
-    truth, fix, attacked, cov, msgs = _world(scenario, seeds)
+    truth, fix, attacked, cov, initial, msgs = _world(scenario, seeds)
     r_count, epochs, n, _ = truth.shape
     b, dt = r_count * n, scenario.world.dt_s
     fx = scenario.fixes
-    draws = [RunDraws(scenario, s) for s in seeds]
     x = np.zeros((b, 8))
-    x[:, :3] = np.concatenate([d.initial for d in draws])
+    x[:, :3] = initial.reshape(b, 3)
     p = np.zeros((b, 8, 8))
     p[:, :3, :3] = cov.reshape(b, 3, 3)
     p[:, 3:6, 3:6] = scenario.motion.init_speed_sigma_mps**2 * np.eye(3)

@@ -65,33 +65,31 @@ class _Attack:
 
     #: Whether ``ranges`` changes anything (the run loop skips it otherwise).
     tampers_ranges = False
-    #: Whether :meth:`noise` and :meth:`drawn` stand for :meth:`broadcast` (all epochs' draws
-    #: made at the run's start, every run's broadcasts at once).
-    predraws = False
+
+    @property
+    def predraws(self) -> bool:
+        """Whether the attack defines :meth:`noise` (and with it ``drawn``), which then stand
+        for :meth:`broadcast`: all epochs' draws made at the run's start, every run's
+        broadcasts at once."""
+        return type(self).noise is not _Attack.noise
 
     def ranges(self, epoch: int, measured: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Ranges (metres) honest UAVs measure to malicious ones, given the untampered ones."""
         return measured
 
-    def noise(self, rng: np.random.Generator, epochs: int, n: int) -> np.ndarray:
-        """All of a run's broadcast draws at once, (epochs, n, 3), for an attack that
-        ``predraws``: every epoch draws one such (n, 3) block from ``rng`` and nothing else, and
-        numpy's generators give the same numbers drawn at once as block by block. The others
-        are asked epoch by epoch (:meth:`broadcast`)."""
-        raise NotImplementedError
-
-    def drawn(self, truth: np.ndarray, noise: np.ndarray):
-        """The broadcasts of :meth:`broadcast` from truth (..., n, 3) and that epoch's block of
-        :meth:`noise`, for any leading shape (all runs at once): (positions, covariances or
-        None)."""
-        raise NotImplementedError
+    def noise(self, rng: np.random.Generator, epochs: int, n: int) -> np.ndarray | None:
+        """All of a run's broadcast draws at once, (epochs, n, 3), for an attack whose every
+        epoch draws one such (n, 3) block from ``rng`` and nothing else (numpy's generators
+        give the same numbers drawn at once as block by block). Such an attack overrides this
+        and defines ``drawn(truth, noise)``: the broadcasts of :meth:`broadcast` from truth
+        (..., n, 3) and that epoch's block, for any leading shape (all runs at once). The
+        others keep this None and are asked epoch by epoch (:meth:`broadcast`)."""
+        return None
 
 
 @dataclass
 class Spoofing(_Attack):
     box_m: float = 20.0
-
-    predraws = True
 
     def broadcast(self, epoch, truth, malicious, rng):
         return self.drawn(truth, rng.uniform(-self.box_m, self.box_m, truth.shape))
@@ -120,7 +118,6 @@ class RangeBias(_Attack):
     report_sigma_m: float = 1.0
 
     tampers_ranges = True
-    predraws = True
 
     def broadcast(self, epoch, truth, malicious, rng):
         return _honest_report(truth, self.report_sigma_m, rng)

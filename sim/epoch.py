@@ -260,19 +260,18 @@ class SimWorld:
         """The attackers' broadcasts (positions, covariances or None, which runs report one)
         and their tampering with the ranges measured to them (in place)."""
         r_count, n = self.r_count, self.n
+        to_bad = self.malicious[run_of, j]
+        bounds = np.concatenate([[0], np.cumsum(np.bincount(run_of, minlength=r_count))])
         if self.attack_noise is not None:  # every run at once, from the draws made at start
             attack = self.attacks[0]
             spoof_pos, spoof_cov = attack.drawn(self.pos, self.attack_noise[:, t])
             if attack.tampers_ranges:
-                hit = np.flatnonzero(self.malicious[run_of, j])
+                hit = np.flatnonzero(to_bad)
                 noisy[hit] = attack.ranges(t, noisy[hit], None)
-            bounds = np.concatenate([[0], np.cumsum(np.bincount(run_of, minlength=r_count))])
             return spoof_pos, spoof_cov, np.full(r_count, spoof_cov is not None), bounds
         spoof_pos = np.empty((r_count, n, 3))
         spoof_cov = None
         has_cov = np.zeros(r_count, dtype=bool)
-        to_bad = self.malicious[run_of, j]
-        bounds = np.concatenate([[0], np.cumsum(np.bincount(run_of, minlength=r_count))])
         for r, d in enumerate(self.draws):
             attack = self.attacks[r]
             sp, sc = attack.broadcast(t, self.pos[r], self.malicious[r], d.rng["adversary_noise"])
