@@ -2,7 +2,10 @@
 the centralized presets against the default, and the centre's cost per epoch as a run grows
 longer, with its 10 s window and with a window as long as the run (nothing marginalised).
 
-    python -m benchmarks.bench_centralized [--runs 100] [--epochs 90]
+    python -m benchmarks.bench_centralized [--runs 100] [--epochs 90] [--presets A,B]
+
+The presets that give each UAV a graph of its own (centralized-own-ranges,
+centralized-neighbourhood) cost n graphs a run; ``--presets`` picks what to time.
 """
 
 from __future__ import annotations
@@ -21,9 +24,9 @@ from sim.run import _candidates, platform_accel_sigma
 PRESETS = ("default", "centralized", "centralized-smoother")
 
 
-def _ensemble(runs: int) -> None:
+def _ensemble(runs: int, presets) -> None:
     seeds = run_seeds(1, runs)
-    for preset in PRESETS:
+    for preset in presets:
         scenario = sim.Scenario.paper().with_(refine={"preset": preset})
         start = time.perf_counter()
         sim.run_many_arrays(scenario, seeds, cramer_rao=False)
@@ -56,10 +59,15 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_centralized")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--epochs", type=int, default=90)
+    parser.add_argument("--presets", default=",".join(PRESETS))
     args = parser.parse_args(argv)
+    presets = args.presets.split(",")
+    bad = [p for p in presets if p not in sim.PRESETS]
+    if bad:
+        parser.error(f"--presets: {bad[0]!r} is not one of {', '.join(sim.PRESETS)}")
     print(f"command: python -m benchmarks.bench_centralized --runs {args.runs} "
-          f"--epochs {args.epochs}")
-    _ensemble(args.runs)
+          f"--epochs {args.epochs} --presets {args.presets}")
+    _ensemble(args.runs, presets)
     marks = [k for k in (5, 15, 30, 60, 90) if k <= args.epochs]
     for lag in (10.0, 1e9):
         times = np.array(_per_epoch(args.epochs, lag))

@@ -34,6 +34,11 @@ once with Levenberg-Marquardt from the filter's estimates and returns every epoc
 all epochs (the offline smoother) with gtsam.Marginals. Rows are grouped into swarms by
 ``row // id_space`` (a run of the simulator): one smoother per swarm, the ids of neighbours index
 rows of the same swarm.
+
+``CentralizedConfig.view`` other than ``swarm`` gives each UAV a graph of its own, with the same
+states and fixes but only the ranges that UAV measured (``own-ranges``) or those and the ranges
+of the UAVs it heard that epoch (``neighbourhood``), and reads that UAV's estimate from it: the
+one-hop yardsticks between a node and the centre (docs/methods.md, "Where the gaps come from").
 """
 
 from __future__ import annotations
@@ -77,8 +82,9 @@ class _Swarm:
     """One swarm's fixed-lag smoother and, for ``smoothed()``, its whole graph."""
 
     def __init__(self, n: int, initial_position: np.ndarray, initial_covariance: np.ndarray,
-                 config: CentralizedConfig) -> None:
+                 config: CentralizedConfig, ego: int | None = None) -> None:
         self.n, self.config, self.step, self.time_s = n, config, 0, 0.0
+        self.ego = ego  # None: the swarm's graph; else the UAV whose own view it is
         self.lag = gtsam.BatchFixedLagSmoother(config.lag_s, _lm_params())
         self.all_factors = gtsam.NonlinearFactorGraph() if config.smoother else None
         self.all_values = gtsam.Values()  # every state's latest estimate (the smoother's start)
@@ -133,11 +139,13 @@ class _Swarm:
 
     def _measurements(self, graph, values, fix_available, fix_position, fix_covariance,
                       cand: Candidates, rows: slice, velocity, velocity_cov) -> None:
-        """The fixes, ranges and velocity readings of this epoch; a fix is also the initial
-        value of its UAV's position."""
+        """The fixes, ranges and velocity readings of this epoch (in one UAV's own view only the
+        ranges its ``view`` names: :meth:`_rangers`); a fix is also the initial value of its
+        UAV's position."""
         n, k, cfg = self.n, self.step, self.config
         unreported = gtsam.noiseModel.Isotropic.Sigma(3, cfg.unreported_sigma_m)
         ids, ranges, sigmas = cand.ids[rows], cand.range[rows], cand.sigma[rows]
+        rangers = self._rangers(ids)
         for i in range(n):
             b = rows.start + i
             key = _key("p", k, i, n)
@@ -151,11 +159,25 @@ class _Swarm:
                 graph.add(gtsam.PriorFactorPoint3(_key("v", k, i, n), velocity[b],
                                                   gtsam.noiseModel.Gaussian.Covariance(
                                                       velocity_cov[b])))
+            if not rangers[i]:
+                continue
             for slot in np.flatnonzero(ids[i] >= 0):
                 j = int(ids[i, slot])
                 model = _huber(gtsam.noiseModel.Isotropic.Sigma(1, float(sigmas[i, slot])))
                 graph.add(gtsam.RangeFactor3(key, _key("p", k, j, n), float(ranges[i, slot]),
                                              model))
+
+    def _rangers(self, ids: np.ndarray) -> np.ndarray:
+        """(n,) whose ranges this graph holds: everyone's (the swarm's graph), the ego's
+        (``own-ranges``), or the ego's and those of the UAVs it heard this epoch
+        (``neighbourhood``); ``ids`` (n, C) the swarm's candidates."""
+        if self.ego is None:
+            return np.ones(self.n, dtype=bool)
+        rangers = np.zeros(self.n, dtype=bool)
+        rangers[self.ego] = True
+        if self.config.view == "neighbourhood":
+            rangers[ids[self.ego][ids[self.ego] >= 0]] = True
+        return rangers
 
     def advance(self, dt: float, fix_available, fix_position, fix_covariance,
                 cand: Candidates, rows: slice, velocity, velocity_cov):
@@ -221,8 +243,10 @@ class CentralizedSwarm:
         if not (np.isfinite(position).all() and np.isfinite(covariance).all()):
             raise FgRefineError("the centre needs a finite initial state for every row")
         self.config, self.n, self.default_dt_s = config, id_space, default_dt_s
-        self.swarms = [_Swarm(id_space, position[s:s + id_space], covariance[s:s + id_space],
-                              config) for s in range(0, b, id_space)]
+        egos = [None] if config.view == "swarm" else range(id_space)
+        # per swarm, its graphs: one, or (a UAV's own view) one per UAV, its row read from it
+        self.swarms = [[_Swarm(id_space, position[s:s + id_space], covariance[s:s + id_space],
+                               config, ego) for ego in egos] for s in range(0, b, id_space)]
         self.b, self.now = b, None
 
     def _dt(self, now: float | None) -> float:
@@ -246,11 +270,13 @@ class CentralizedSwarm:
         dt = self._dt(now)
         fix_available = np.asarray(fix_available, dtype=bool)
         position, covariance = np.empty((self.b, 3)), np.empty((self.b, 3, 3))
-        for s, swarm in enumerate(self.swarms):
+        for s, graphs in enumerate(self.swarms):
             rows = slice(s * self.n, (s + 1) * self.n)
-            position[rows], covariance[rows] = swarm.advance(
-                dt, fix_available, fix_position, fix_covariance, cand, rows, velocity,
-                velocity_cov)
+            for graph in graphs:
+                pos, cov = graph.advance(dt, fix_available, fix_position, fix_covariance, cand,
+                                         rows, velocity, velocity_cov)
+                mine = slice(None) if graph.ego is None else slice(graph.ego, graph.ego + 1)
+                position[rows][mine], covariance[rows][mine] = pos[mine], cov[mine]
         return self._result(position, covariance, fix_available, cand)
 
     def _result(self, position, covariance, fix_available, cand: Candidates) -> SwarmStep:
@@ -269,7 +295,7 @@ class CentralizedSwarm:
         of them (needs ``CentralizedConfig(smoother=True)``)."""
         if not self.config.smoother:
             raise FgRefineError("smoothed() needs CentralizedConfig(smoother=True)")
-        parts = [swarm.smoothed() for swarm in self.swarms]
+        parts = [graphs[0].smoothed() for graphs in self.swarms]
         return (np.concatenate([p[0] for p in parts], axis=1),
                 np.concatenate([p[1] for p in parts], axis=1))
 

@@ -21,7 +21,7 @@ __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCA
            "FLAG_RULES", "WEIGHT_RULES", "TRUST_REFERENCES", "FUSIONS", "FIX_CORRELATIONS",
            "BROADCASTS", "MOTION_MODELS", "RefineConfig", "TrustConfig",
            "NodeConfig", "IntegrityConfig", "Static", "RandomWalk", "ConstantVelocity",
-           "MotionModel", "CentralizedConfig", "KINEMATIC_SIGMA_M"]
+           "MotionModel", "CentralizedConfig", "CENTRALIZED_VIEWS", "KINEMATIC_SIGMA_M"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849,
@@ -544,6 +544,9 @@ class NodeConfig(_Validated):
 #: declares the published swarm's systems indeterminate (8 of 10 seeds, measured).
 KINEMATIC_SIGMA_M = 1e-2
 
+#: What each of the centre's graphs sees (CentralizedConfig.view).
+CENTRALIZED_VIEWS = ("swarm", "own-ranges", "neighbourhood")
+
 
 @dataclass(frozen=True)
 class CentralizedConfig(_Validated):
@@ -560,6 +563,15 @@ class CentralizedConfig(_Validated):
         so an epoch's cost stays flat (docs/methods.md: the window against the whole past,
         measured).
     smoother : also keep what ``smoothed()`` needs (the ``centralized-smoother`` preset).
+    view : ``swarm``, the centre: one graph per swarm with every range any UAV measured;
+        ``own-ranges``, one graph per UAV with only the ranges that UAV measured and every
+        UAV's fixes, each UAV's estimate read from its own graph (the
+        ``centralized-own-ranges`` preset: what a node could reach whose neighbours sent it
+        their raw fixes and that estimated their states jointly with its own; n graphs per
+        swarm, n times the centre's cost); ``neighbourhood``, as ``own-ranges`` with the ranges
+        the UAVs it hears in an epoch measured then (to anyone) added (``centralized-
+        neighbourhood``: neighbours that also sent the ranges they measured). Not with
+        ``smoother``.
     """
 
     accel_sigma_mps2: float = 0.2
@@ -567,8 +579,13 @@ class CentralizedConfig(_Validated):
     unreported_sigma_m: float = 10.0
     lag_s: float = 10.0
     smoother: bool = False
+    view: str = "swarm"
 
     def __post_init__(self) -> None:
         for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "lag_s"):
             v.real(f"CentralizedConfig.{name}", getattr(self, name), low=0.0, low_open=True)
         v.boolean("CentralizedConfig.smoother", self.smoother)
+        v.choice("CentralizedConfig.view", self.view, CENTRALIZED_VIEWS)
+        if self.smoother and self.view != "swarm":
+            raise FgRefineError(f"CentralizedConfig: smoother needs view='swarm' (the whole "
+                                f"swarm's graph), got view={self.view!r}")

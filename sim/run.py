@@ -24,7 +24,7 @@ import fg_refine as fr
 
 from .bound import POSTERIOR_BOUND_MAX_UAVS, PosteriorBound
 from .epoch import Epoch, SimWorld, motion_rms_mps
-from .scenario import CENTRALIZED_PRESETS, Scenario, ScenarioError
+from .scenario import CENTRALIZED_PRESETS, CENTRALIZED_VIEW, Scenario, ScenarioError
 from .world import range_sigma
 
 if TYPE_CHECKING:  # pandas is imported where a frame is made: pool workers start without it
@@ -156,8 +156,10 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
     uav_epochs = float(runs) * w.epochs * n
     per_epoch = float(runs) * n * (3.0 * heard * BYTES_PER_MESSAGE + (n * 24.0 if n <= 200 else 0))
     engine = "centralized" if scenario.refine.preset in CENTRALIZED_PRESETS else backend
+    own_views = CENTRALIZED_VIEW.get(scenario.refine.preset, "swarm") != "swarm"
+    graphs = n if own_views else 1  # one graph per UAV
     return (uav_epochs * BYTES_PER_UAV_EPOCH + per_epoch,
-            uav_epochs * SECONDS_PER_UAV_EPOCH[engine] * (1.0 + heard / 3.0))
+            uav_epochs * SECONDS_PER_UAV_EPOCH[engine] * (1.0 + heard / 3.0) * graphs)
 
 
 def check_backend(scenario: Scenario, backend: str) -> None:

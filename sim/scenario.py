@@ -39,11 +39,17 @@ ATTACKS = ("spoofing", "covariance-lie", "range-enlarge", "range-reduce", "collu
 #: UAVs that are victims, and no UAV is malicious.
 OWN_FIX_ATTACKS = ("gnss-drift", "gnss-jump", "gnss-regional", "gnss-denied")
 #: Refinement presets: the published method, this toolkit's default (both per-UAV nodes) and the
-#: centralized reference (fg_refine.centralized: one fixed-lag smoother over the swarm, or the
-#: smoother of its whole graph).
-PRESETS = ("paper", "default", "centralized", "centralized-smoother")
-#: The presets that run the centre instead of a node per UAV.
-CENTRALIZED_PRESETS = ("centralized", "centralized-smoother")
+#: centralized references (fg_refine.centralized: one fixed-lag smoother over the swarm, the
+#: smoother of its whole graph, or one filter per UAV over every fix and that UAV's own ranges,
+#: or those and the ranges of the UAVs it hears).
+PRESETS = ("paper", "default", "centralized", "centralized-smoother", "centralized-own-ranges",
+           "centralized-neighbourhood")
+#: The presets that run the centre instead of a node per UAV, and the centre's view in each
+#: (fg_refine.CentralizedConfig.view).
+CENTRALIZED_VIEW = {"centralized": "swarm", "centralized-smoother": "swarm",
+                    "centralized-own-ranges": "own-ranges",
+                    "centralized-neighbourhood": "neighbourhood"}
+CENTRALIZED_PRESETS = tuple(CENTRALIZED_VIEW)
 
 
 class ScenarioError(FgRefineError):
@@ -347,12 +353,13 @@ def _refuse_node_keys(self) -> None:
 def _centralized_config(self, accel_sigma_mps2: float, speed_sigma_mps: float):
     """The centre's models (fg_refine.CentralizedConfig) for a centralized preset, given the
     platform's motion (sim.run derives both from the world), the smoother for
-    centralized-smoother."""
+    centralized-smoother, each UAV's own view for the others (CENTRALIZED_VIEW)."""
     import fg_refine as fr
 
     return fr.CentralizedConfig(accel_sigma_mps2=accel_sigma_mps2,
                                 speed_sigma_mps=speed_sigma_mps,
-                                smoother=self.preset == "centralized-smoother")
+                                smoother=self.preset == "centralized-smoother",
+                                view=CENTRALIZED_VIEW[self.preset])
 
 
 def _node_config(self, links: Links, dt_s: float):

@@ -166,7 +166,71 @@ def test_swarms_are_independent():
         np.testing.assert_allclose(got.position[4:], ref.position, atol=1e-12)
 
 
+def _only_rows(cand: Candidates, rows) -> Candidates:
+    """The candidates with every row outside ``rows`` emptied (it measured no range)."""
+    keep = np.zeros(cand.ids.shape[0], dtype=bool)
+    keep[list(rows)] = True
+    return Candidates(np.where(keep[:, None], cand.ids, -1), cand.position, cand.range,
+                      cand.sigma, cand.quality, cand.stamp)
+
+
+def _run(cfg, swarm, cands=None):
+    _, fixes, cov, available, own, initial, sig = swarm
+    centre = fr.CentralizedSwarm(cfg, initial, np.stack([s**2 * np.eye(3) for s in sig]),
+                                 id_space=len(sig))
+    return [centre.step(available[t], fixes[t], cov, c)
+            for t, c in enumerate(own if cands is None else cands)]
+
+
+def test_own_view_is_the_centre_of_that_uavs_ranges():
+    """Each UAV's own-ranges estimate is the centre's estimate of it when only that UAV
+    measured ranges (every UAV's fixes still in): the two graphs are the same graph."""
+    swarm = _swarm(4)
+    own = _run(fr.CentralizedConfig(accel_sigma_mps2=0.3, view="own-ranges"), swarm)
+    centre = fr.CentralizedConfig(accel_sigma_mps2=0.3)
+    for ego in range(4):
+        ref = _run(centre, swarm, [_only_rows(c, [ego]) for c in swarm[4]])
+        for got, want in zip(own, ref, strict=True):
+            np.testing.assert_allclose(got.position[ego], want.position[ego], atol=1e-9)
+            np.testing.assert_allclose(got.covariance[ego], want.covariance[ego], atol=1e-9)
+
+
+def test_neighbourhood_view_adds_the_ranges_of_the_uavs_heard():
+    """UAV 0 hears only UAV 1 (its other candidates emptied): its neighbourhood estimate is the
+    centre's when only UAVs 0 and 1 measured ranges; UAV 2, hearing everyone, gets the whole
+    swarm's centre."""
+    swarm = list(_swarm(6))
+    heard_one = []
+    for c in swarm[4]:
+        ids = c.ids.copy()
+        ids[0, 1:] = -1  # row 0's candidates are [1, 2, 3]: keep UAV 1
+        heard_one.append(Candidates(ids, c.position, c.range, c.sigma, c.quality, c.stamp))
+    swarm[4] = heard_one
+    got = _run(fr.CentralizedConfig(accel_sigma_mps2=0.3, view="neighbourhood"), swarm)
+    centre = fr.CentralizedConfig(accel_sigma_mps2=0.3)
+    pair = _run(centre, swarm, [_only_rows(c, [0, 1]) for c in swarm[4]])
+    whole = _run(centre, swarm)
+    for g, p, w in zip(got, pair, whole, strict=True):
+        np.testing.assert_allclose(g.position[0], p.position[0], atol=1e-9)
+        np.testing.assert_allclose(g.position[2], w.position[2], atol=1e-9)
+    assert not np.allclose(got[-1].position[0], whole[-1].position[0], atol=1e-6)
+
+
+def test_own_view_ignores_the_other_uavs_ranges():
+    """UAV 0's own-ranges estimate does not move when the ranges UAV 1 measured change; the
+    centre's does (they tie UAV 1 to the others, and through them to UAV 0)."""
+    swarm = _swarm(5)
+    moved = [Candidates(c.ids, c.position, c.range + 3.0 * (np.arange(4) == 1)[:, None],
+                        c.sigma, c.quality, c.stamp) for c in swarm[4]]
+    for view, same in (("own-ranges", True), ("swarm", False)):
+        cfg = fr.CentralizedConfig(accel_sigma_mps2=0.3, view=view)
+        a, b = _run(cfg, swarm)[-1], _run(cfg, swarm, moved)[-1]
+        assert np.allclose(a.position[0], b.position[0], atol=1e-9) == same, view
+
+
 @pytest.mark.parametrize("kwargs, match", [
+    ({"view": "neighbours"}, "view"),
+    ({"view": "own-ranges", "smoother": True}, "smoother needs view='swarm'"),
     ({"accel_sigma_mps2": 0.0}, "accel_sigma_mps2"),
     ({"speed_sigma_mps": -1.0}, "speed_sigma_mps"),
     ({"unreported_sigma_m": math.inf}, "unreported_sigma_m"),
@@ -207,6 +271,23 @@ def test_node_options_are_refused_naming_them():
                                                         "trust": False})
     with pytest.raises(fr.FgRefineError, match="backend='gtsam'.*'centralized'"):
         sim.run_many_arrays(_scenario("centralized"), [1], backend="gtsam")
+
+
+def test_own_ranges_preset_runs_a_graph_per_uav():
+    """The preset runs through the simulator (finite errors, unlike the centre's from the
+    first epoch on, whose graph holds every UAV's ranges), its time estimate is n graphs'
+    worth, and node keys are refused for it as for the centre."""
+    sc = _scenario("centralized-own-ranges", epochs=4)
+    out = sim.run_many_arrays(sc, [3], cramer_rao=False)
+    ref = sim.run_many_arrays(_scenario("centralized", epochs=4), [3], cramer_rao=False)
+    first = out["epoch"] == 0  # the views hold fewer ranges than the centre
+    assert np.isfinite(out["refined_err"]).all()
+    assert not np.allclose(out["refined_err"][first], ref["refined_err"][first])
+    n = sc.world.n_uavs
+    assert sim.footprint(sc)[1] == pytest.approx(n * sim.footprint(
+        _scenario("centralized", epochs=4))[1])
+    with pytest.raises(sim.ScenarioError, match=r"refine\.kernel .*'centralized-own-ranges'"):
+        sc.with_(refine={"preset": "centralized-own-ranges", "kernel": "huber"})
 
 
 def test_the_centre_sees_the_attackers_claimed_fixes():
