@@ -156,10 +156,12 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
     uav_epochs = float(runs) * w.epochs * n
     per_epoch = float(runs) * n * (3.0 * heard * BYTES_PER_MESSAGE + (n * 24.0 if n <= 200 else 0))
     engine = "centralized" if scenario.refine.preset in CENTRALIZED_PRESETS else backend
-    own_views = CENTRALIZED_VIEW.get(scenario.refine.preset, "swarm") != "swarm"
-    graphs = n if own_views else 1  # one graph per UAV
+    # a UAV's own view: n graphs, each with every state and fix but a share of the ranges
+    view = CENTRALIZED_VIEW.get(scenario.refine.preset, "swarm")
+    graphs, share = {"swarm": (1, 1.0), "own-ranges": (n, 1.0 / n),
+                     "neighbourhood": (n, min(1.0, (1.0 + heard) / n))}[view]
     return (uav_epochs * BYTES_PER_UAV_EPOCH + per_epoch,
-            uav_epochs * SECONDS_PER_UAV_EPOCH[engine] * (1.0 + heard / 3.0) * graphs)
+            uav_epochs * SECONDS_PER_UAV_EPOCH[engine] * graphs * (1.0 + share * heard / 3.0))
 
 
 def check_backend(scenario: Scenario, backend: str) -> None:

@@ -275,17 +275,17 @@ def test_node_options_are_refused_naming_them():
 
 def test_own_ranges_preset_runs_a_graph_per_uav():
     """The preset runs through the simulator (finite errors, unlike the centre's from the
-    first epoch on, whose graph holds every UAV's ranges), its time estimate is n graphs'
-    worth, and node keys are refused for it as for the centre."""
+    first epoch on, whose graph holds every UAV's ranges), its time estimate is n graphs of
+    fewer ranges each, and node keys are refused for it as for the centre."""
     sc = _scenario("centralized-own-ranges", epochs=4)
     out = sim.run_many_arrays(sc, [3], cramer_rao=False)
     ref = sim.run_many_arrays(_scenario("centralized", epochs=4), [3], cramer_rao=False)
     first = out["epoch"] == 0  # the views hold fewer ranges than the centre
     assert np.isfinite(out["refined_err"]).all()
     assert not np.allclose(out["refined_err"][first], ref["refined_err"][first])
-    n = sc.world.n_uavs
-    assert sim.footprint(sc)[1] == pytest.approx(n * sim.footprint(
-        _scenario("centralized", epochs=4))[1])
+    seconds = sim.footprint(sc)[1]
+    centre = sim.footprint(_scenario("centralized", epochs=4))[1]
+    assert 4.0 * centre < seconds < sc.world.n_uavs * centre  # measured: 5.3x at 10 UAVs
     with pytest.raises(sim.ScenarioError, match=r"refine\.kernel .*'centralized-own-ranges'"):
         sc.with_(refine={"preset": "centralized-own-ranges", "kernel": "huber"})
 
