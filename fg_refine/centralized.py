@@ -85,6 +85,7 @@ class _Swarm:
                  config: CentralizedConfig, ego: int | None = None) -> None:
         self.n, self.config, self.step, self.time_s = n, config, 0, 0.0
         self.ego = ego  # None: the swarm's graph; else the UAV whose own view it is
+        self.last_fix: dict[int, tuple] = {}  # UAV -> (step, time s, fix, covariance)
         self.lag = gtsam.BatchFixedLagSmoother(config.lag_s, _lm_params())
         self.all_factors = gtsam.NonlinearFactorGraph() if config.smoother else None
         self.all_values = gtsam.Values()  # every state's latest estimate (the smoother's start)
@@ -151,9 +152,8 @@ class _Swarm:
             key = _key("p", k, i, n)
             if fix_available[b]:
                 cov = fix_covariance[b]
-                model = unreported if np.isnan(cov).any() else \
-                    gtsam.noiseModel.Gaussian.Covariance(cov)
-                graph.add(gtsam.PriorFactorPoint3(key, fix_position[b], _huber(model)))
+                cov = np.full((3, 3), np.nan) if np.isnan(cov).any() else cov
+                graph.add(self._fix_factor(i, fix_position[b], cov, unreported))
                 values.update(key, fix_position[b])
             if velocity is not None:
                 graph.add(gtsam.PriorFactorPoint3(_key("v", k, i, n), velocity[b],
@@ -166,6 +166,37 @@ class _Swarm:
                 model = _huber(gtsam.noiseModel.Isotropic.Sigma(1, float(sigmas[i, slot])))
                 graph.add(gtsam.RangeFactor3(key, _key("p", k, j, n), float(ranges[i, slot]),
                                              model))
+
+    def _fix_factor(self, i: int, z: np.ndarray, cov: np.ndarray,
+                    unreported) -> gtsam.NonlinearFactor:
+        """UAV i's fix z at this step, Huber. White fixes (or a fix that starts a regime: the
+        first, or one whose reported covariance changed): a prior N(z, Sigma). With a
+        Gauss-Markov error of time constant tau, b_k = r b_{k-m} + w, r = exp(-age / tau), w ~
+        N(0, (1 - r^2) Sigma), m steps (age seconds) after the regime's last fix z', the fix
+        given the past is p_k - r p_{k-m} = z - r z' + w: a linear factor on the two positions
+        (exact: the process is Markov, so this chain of conditionals is the fixes' joint
+        likelihood). A last fix older than the smoother's window starts a regime too."""
+        n, k, cfg = self.n, self.step, self.config
+        key = _key("p", k, i, n)
+        last = self.last_fix.get(i)
+        self.last_fix[i] = (k, self.time_s, z.copy(), cov)
+        reported = not np.isnan(cov).any()
+        model = gtsam.noiseModel.Gaussian.Covariance(cov) if reported else unreported
+        if (cfg.fix_correlation_s == 0.0 or not reported or last is None
+                or not np.array_equal(last[3], cov) or self.time_s - last[1] >= cfg.lag_s):
+            return gtsam.PriorFactorPoint3(key, z, _huber(model))
+        r = float(np.exp(-(self.time_s - last[1]) / cfg.fix_correlation_s))
+        rhs = z - r * last[2]
+        jac = [-r * np.eye(3), np.eye(3)]
+
+        def error(this, values, jacobians):
+            if jacobians is not None:
+                jacobians[0], jacobians[1] = jac
+            keys = this.keys()
+            return values.atPoint3(keys[1]) - r * values.atPoint3(keys[0]) - rhs
+
+        noise = gtsam.noiseModel.Gaussian.Covariance((1.0 - r * r) * cov)
+        return gtsam.CustomFactor(_huber(noise), [_key("p", last[0], i, n), key], error)
 
     def _rangers(self, ids: np.ndarray) -> np.ndarray:
         """(n,) whose ranges this graph holds: everyone's (the swarm's graph), the ego's

@@ -572,6 +572,10 @@ class CentralizedConfig(_Validated):
         the UAVs it hears in an epoch measured then (to anyone) added (``centralized-
         neighbourhood``: neighbours that also sent the ranges they measured). Not with
         ``smoother``.
+    fix_correlation_s : tau, the time constant (s) of each axis's fix error as a first-order
+        Gauss-Markov process of the reported covariance (0: white, every fix independent);
+        the simulator passes its world's ``[fixes] correlation_s``, so the centre knows the
+        error model the node has to learn (docs/methods.md).
     """
 
     accel_sigma_mps2: float = 0.2
@@ -580,12 +584,14 @@ class CentralizedConfig(_Validated):
     lag_s: float = 10.0
     smoother: bool = False
     view: str = "swarm"
+    fix_correlation_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "lag_s"):
             v.real(f"CentralizedConfig.{name}", getattr(self, name), low=0.0, low_open=True)
         v.boolean("CentralizedConfig.smoother", self.smoother)
         v.choice("CentralizedConfig.view", self.view, CENTRALIZED_VIEWS)
+        v.real("CentralizedConfig.fix_correlation_s", self.fix_correlation_s, low=0.0)
         if self.smoother and self.view != "swarm":
             raise FgRefineError(f"CentralizedConfig: smoother needs view='swarm' (the whole "
                                 f"swarm's graph), got view={self.view!r}")

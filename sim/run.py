@@ -486,7 +486,8 @@ class _Estimator:
         self.lead_s = 0.0  # how far ahead the last broadcasts are valid (s)
         if self.central:
             config = scenario.refine.centralized_config(platform_accel_sigma(scenario, sw.world),
-                                                        scenario.motion.init_speed_sigma_mps)
+                                                        scenario.motion.init_speed_sigma_mps,
+                                                        scenario.fixes.correlation_s)
             self.nodes = fr.CentralizedSwarm(config, initial, initial_cov, id_space=sw.n,
                                              default_dt_s=scenario.world.dt_s)
             self.smoother = config.smoother

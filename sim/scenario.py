@@ -350,14 +350,17 @@ def _refuse_node_keys(self) -> None:
             "none (the centre weighs every range itself: leave it out)")
 
 
-def _centralized_config(self, accel_sigma_mps2: float, speed_sigma_mps: float):
+def _centralized_config(self, accel_sigma_mps2: float, speed_sigma_mps: float,
+                        fix_correlation_s: float = 0.0):
     """The centre's models (fg_refine.CentralizedConfig) for a centralized preset, given the
-    platform's motion (sim.run derives both from the world), the smoother for
-    centralized-smoother, each UAV's own view for the others (CENTRALIZED_VIEW)."""
+    platform's motion (sim.run derives both from the world) and the fixes' error correlation
+    time (the world's: the reference knows the model), the smoother for centralized-smoother,
+    each UAV's own view for the others (CENTRALIZED_VIEW)."""
     import fg_refine as fr
 
     return fr.CentralizedConfig(accel_sigma_mps2=accel_sigma_mps2,
                                 speed_sigma_mps=speed_sigma_mps,
+                                fix_correlation_s=fix_correlation_s,
                                 smoother=self.preset == "centralized-smoother",
                                 view=CENTRALIZED_VIEW[self.preset])
 

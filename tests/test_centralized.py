@@ -60,6 +60,72 @@ def test_one_uav_with_fixes_is_the_kalman_filter(accel, fix_sigma, dt, wiggle):
         np.testing.assert_allclose(got.covariance[0], cov, rtol=1e-7, atol=1e-10)
 
 
+def _kalman_gm(cov0, speed_sigma, accel_sigma, dt, tau, fixes, fix_cov):
+    """The same filter with the fix's error b a Gauss-Markov state: x = (p, v, b), b' = r b +
+    w with r = exp(-dt / tau) and Var(w) = (1 - r^2) Sigma (b starts stationary, N(0, Sigma)),
+    a fix z = p + b exactly, None a missing fix."""
+    r = np.exp(-dt / tau)
+    f = np.eye(9)
+    f[:3, 3:6], f[6:, 6:] = dt * np.eye(3), r * np.eye(3)
+    q = np.zeros((9, 9))
+    g = np.vstack([dt * np.eye(3), np.eye(3)])
+    q[:6, :6] = (accel_sigma * dt) ** 2 * g @ g.T
+    q[:3, :3] += KINEMATIC_SIGMA_M**2 * np.eye(3)
+    q[6:, 6:] = (1.0 - r * r) * fix_cov
+    x, p = np.zeros(9), np.zeros((9, 9))
+    p[:3, :3], p[3:6, 3:6], p[6:, 6:] = cov0, speed_sigma**2 * np.eye(3), fix_cov
+    h = np.hstack([np.eye(3), np.zeros((3, 3)), np.eye(3)])
+    out = []
+    for z in fixes:
+        x, p = f @ x, f @ p @ f.T + q
+        if z is not None:
+            k = p @ h.T @ np.linalg.inv(h @ p @ h.T)
+            x, p = x + k @ (z - h @ x), (np.eye(9) - k @ h) @ p
+        out.append((x[:3].copy(), p[:3, :3].copy()))
+    return out
+
+
+def test_correlated_fixes_are_the_kalman_filter_with_the_error_as_a_state():
+    """With fix_correlation_s the centre's chain of differenced fixes (a missing fix between:
+    r^2 over two steps) is exactly the filter that carries the Gauss-Markov error as a state,
+    which ends less certain than the white filter of the same fixes."""
+    dt, tau, sig = 1.0, 2.0, 1.5
+    fix_cov = sig**2 * np.eye(3)
+    cov0 = np.diag([1.0, 1.0, 2.25])
+    rng = np.random.default_rng(8)
+    fixes = [0.05 * sig * rng.uniform(-1, 1, 3) for _ in range(6)]
+    fixes[3] = None
+    cfg = fr.CentralizedConfig(accel_sigma_mps2=0.4, fix_correlation_s=tau)
+    centre = fr.CentralizedSwarm(cfg, np.zeros((1, 3)), cov0[None], id_space=1)
+    expected = _kalman_gm(cov0, 1.0, 0.4, dt, tau, fixes, fix_cov)
+    white = _kalman(np.zeros(3), cov0, 1.0, 0.4, dt, [z for z in fixes if z is not None],
+                    fix_cov)
+    for z, (mean, cov) in zip(fixes, expected, strict=True):
+        got = centre.step([z is not None], (np.zeros(3) if z is None else z)[None],
+                          fix_cov[None], _no_ranges(1))
+        np.testing.assert_allclose(got.position[0], mean, atol=1e-8)
+        np.testing.assert_allclose(got.covariance[0], cov, rtol=1e-6, atol=1e-9)
+    # the correlation is what the fixes lose: later fixes count for less than white ones
+    assert np.trace(cov) > 1.05 * np.trace(white[-1][1])
+
+
+def test_a_new_reported_covariance_starts_a_new_error_process():
+    """A fix whose reported covariance changed (the end of a cold start) is a prior again:
+    the centre then equals one that has never seen a fix of the old regime's error."""
+    tau, sig = 5.0, 1.0
+    cfg = fr.CentralizedConfig(accel_sigma_mps2=0.4, fix_correlation_s=tau)
+    cov_a, cov_b = (4 * sig) ** 2 * np.eye(3), sig**2 * np.eye(3)
+    fixes = [np.array([0.1, -0.2, 0.05]), np.array([0.12, -0.1, 0.0])]
+    got = fr.CentralizedSwarm(cfg, np.zeros((1, 3)), np.eye(3)[None], id_space=1)
+    white = fr.CentralizedSwarm(fr.CentralizedConfig(accel_sigma_mps2=0.4), np.zeros((1, 3)),
+                                np.eye(3)[None], id_space=1)
+    for z, cov in zip(fixes, (cov_a, cov_b), strict=True):
+        a = got.step([True], z[None], cov[None], _no_ranges(1))
+        b = white.step([True], z[None], cov[None], _no_ranges(1))
+    np.testing.assert_allclose(a.position, b.position, atol=1e-10)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9)
+
+
 def test_a_missing_fix_is_the_prediction():
     """Hand-computed: at rest with exact state, one step without a fix grows the position's
     variance by (sigma_a dt)^2 dt^2 + sigma_v^2 dt^2 + the kinematic variance."""
@@ -230,6 +296,7 @@ def test_own_view_ignores_the_other_uavs_ranges():
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"view": "neighbours"}, "view"),
+    ({"fix_correlation_s": -1.0}, "fix_correlation_s"),
     ({"view": "own-ranges", "smoother": True}, "smoother needs view='swarm'"),
     ({"accel_sigma_mps2": 0.0}, "accel_sigma_mps2"),
     ({"speed_sigma_mps": -1.0}, "speed_sigma_mps"),
