@@ -136,6 +136,10 @@ def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario)
 #: three, and the centralized presets' smoother), and bytes of the tidy arrays plus the epoch's
 #: working arrays per candidate message.
 SECONDS_PER_UAV_EPOCH = {"compiled": 1e-5, "batch": 1e-5, "gtsam": 5e-4, "centralized": 2.5e-3}
+#: The centre's cost with correlated fixes against white ones: each differenced fix is a
+#: gtsam.CustomFactor whose error is a Python callback (4 realistic runs: about 4 s a run
+#: against 1.3 s published, docs/benchmarks.md).
+CORRELATED_FIX_COST = 3.0
 BYTES_PER_UAV_EPOCH = 8 * len(COLUMNS)
 BYTES_PER_MESSAGE = 1200
 
@@ -160,8 +164,11 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
     view = CENTRALIZED_VIEW.get(scenario.refine.preset, "swarm")
     graphs, share = {"swarm": (1, 1.0), "own-ranges": (n, 1.0 / n),
                      "neighbourhood": (n, min(1.0, (1.0 + heard) / n))}[view]
+    slower = CORRELATED_FIX_COST if engine == "centralized" and scenario.fixes.correlation_s \
+        else 1.0
     return (uav_epochs * BYTES_PER_UAV_EPOCH + per_epoch,
-            uav_epochs * SECONDS_PER_UAV_EPOCH[engine] * graphs * (1.0 + share * heard / 3.0))
+            uav_epochs * SECONDS_PER_UAV_EPOCH[engine] * graphs * slower
+            * (1.0 + share * heard / 3.0))
 
 
 def check_backend(scenario: Scenario, backend: str) -> None:

@@ -13,6 +13,7 @@ import sim
 from fg_refine.centralized import KINEMATIC_SIGMA_M
 from fg_refine.node import Candidates
 from sim.epoch import SimWorld, motion_rms_mps
+from sim.run import CORRELATED_FIX_COST
 
 
 def _no_ranges(b: int) -> Candidates:
@@ -355,6 +356,18 @@ def test_own_ranges_preset_runs_a_graph_per_uav():
     assert 4.0 * centre < seconds < sc.world.n_uavs * centre  # measured: 5.3x at 10 UAVs
     with pytest.raises(sim.ScenarioError, match=r"refine\.kernel .*'centralized-own-ranges'"):
         sc.with_(refine={"preset": "centralized-own-ranges", "kernel": "huber"})
+
+
+def test_the_centre_is_told_the_worlds_fix_correlation():
+    """The realistic world's 30 s reaches the centre's model and its time estimate (three
+    times the white centre's: a Python callback per differenced fix)."""
+    real = sim.Scenario.paper().with_(fixes={"correlation_s": 30.0},
+                                      refine={"preset": "centralized"})
+    assert real.refine.centralized_config(0.4, 1.0, real.fixes.correlation_s) \
+        .fix_correlation_s == 30.0
+    white = _scenario("centralized", epochs=30)
+    assert sim.footprint(real)[1] == pytest.approx(
+        CORRELATED_FIX_COST * sim.footprint(white)[1])
 
 
 def test_the_centre_sees_the_attackers_claimed_fixes():
