@@ -151,9 +151,7 @@ class _Swarm:
             b = rows.start + i
             key = _key("p", k, i, n)
             if fix_available[b]:
-                cov = fix_covariance[b]
-                cov = np.full((3, 3), np.nan) if np.isnan(cov).any() else cov
-                graph.add(self._fix_factor(i, fix_position[b], cov, unreported))
+                graph.add(self._fix_factor(i, fix_position[b], fix_covariance[b], unreported))
                 values.update(key, fix_position[b])
             if velocity is not None:
                 graph.add(gtsam.PriorFactorPoint3(_key("v", k, i, n), velocity[b],
@@ -179,11 +177,11 @@ class _Swarm:
         n, k, cfg = self.n, self.step, self.config
         key = _key("p", k, i, n)
         last = self.last_fix.get(i)
-        self.last_fix[i] = (k, self.time_s, z.copy(), cov)
+        self.last_fix[i] = (k, self.time_s, z.copy(), cov.copy())
         reported = not np.isnan(cov).any()
-        model = gtsam.noiseModel.Gaussian.Covariance(cov) if reported else unreported
         if (cfg.fix_correlation_s == 0.0 or not reported or last is None
                 or not np.array_equal(last[3], cov) or self.time_s - last[1] >= cfg.lag_s):
+            model = gtsam.noiseModel.Gaussian.Covariance(cov) if reported else unreported
             return gtsam.PriorFactorPoint3(key, z, _huber(model))
         r = float(np.exp(-(self.time_s - last[1]) / cfg.fix_correlation_s))
         rhs = z - r * last[2]
