@@ -361,9 +361,10 @@ def _fractions(fractions: Sequence[float]) -> list[float]:
 
 
 def _arms(scenario: sim.Scenario) -> tuple[str, ...]:
-    """The sweep's arms: both for a node preset; the centralized presets have no trust to turn
-    off, and run the method's own arm alone (reported as ``trust``, the method as configured)."""
-    return ARMS[:1] if scenario.refine.preset in sim.CENTRALIZED_PRESETS else ARMS
+    """The sweep's arms: both for a node preset; the centralized presets and the joint node
+    have no trust to turn off, and run the method's own arm alone (reported as ``trust``, the
+    method as configured)."""
+    return ARMS[:1] if scenario.refine.preset in sim.NODELESS_PRESETS else ARMS
 
 
 def _sweep_plan(scenario, runs, seed, fractions) -> _Plan:

@@ -22,6 +22,7 @@ from .config import (
     CentralizedConfig,
     ConstantVelocity,
     IntegrityConfig,
+    JointConfig,
     NodeConfig,
     RandomWalk,
     RefineConfig,
@@ -29,6 +30,7 @@ from .config import (
     TrustConfig,
 )
 from .errors import FgRefineError
+from .joint import JointSwarm
 from .links import (
     PrrWindow,
     distance_quality,
@@ -54,6 +56,8 @@ __all__ = [
     "Candidates",
     "CentralizedConfig",
     "CentralizedSwarm",
+    "JointConfig",
+    "JointSwarm",
     "ConstantVelocity",
     "FgRefineError",
     "IntegrityConfig",

@@ -21,7 +21,8 @@ __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCA
            "FLAG_RULES", "WEIGHT_RULES", "TRUST_REFERENCES", "FUSIONS", "FIX_CORRELATIONS",
            "BROADCASTS", "MOTION_MODELS", "RefineConfig", "TrustConfig",
            "NodeConfig", "IntegrityConfig", "Static", "RandomWalk", "ConstantVelocity",
-           "MotionModel", "CentralizedConfig", "CENTRALIZED_VIEWS", "KINEMATIC_SIGMA_M"]
+           "MotionModel", "CentralizedConfig", "CENTRALIZED_VIEWS", "KINEMATIC_SIGMA_M",
+           "JointConfig", "JOINT_FIX_CORRELATIONS"]
 
 #: Robust kernels and their default parameter (in units of the whitened residual, i.e. sigmas).
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849,
@@ -595,3 +596,55 @@ class CentralizedConfig(_Validated):
         if self.smoother and self.view != "swarm":
             raise FgRefineError(f"CentralizedConfig: smoother needs view='swarm' (the whole "
                                 f"swarm's graph), got view={self.view!r}")
+
+
+#: How the joint node takes the fixes' error in time (JointConfig.fix_correlation).
+JOINT_FIX_CORRELATIONS = ("estimated", "white")
+
+
+@dataclass(frozen=True)
+class JointConfig(_Validated):
+    """The joint node's models (fg_refine.joint: a node that carries the neighbours it hears as
+    states of its own filter, fed their raw fixes).
+
+    Fields
+    ------
+    accel_sigma_mps2 : sigma_a, every UAV's acceleration noise per axis (m/s^2, > 0), for its
+        own state and its neighbours'. A platform spec (the simulator passes its world's
+        motion RMS, walls included, as for the centre).
+    speed_sigma_mps : sigma_v, the prior on a velocity nobody has measured yet (m/s per axis,
+        > 0): the own state's before the first epoch and a neighbour's when its slot opens.
+    slots : k, the neighbours carried at once (>= 1): the link budget (the simulator passes its
+        ``[links] max_neighbours``); the best k fresh links by quality q_ij keep or take a slot.
+    unreported_sigma_m : the per-axis sigma (m) given to a fix reported without a covariance
+        (the judgement the default and the centre share).
+    huber_k : the Huber threshold (> 0) on a range's innovation in units of its predicted sigma;
+        1.345 is 95 % efficiency under Gaussian noise (statistics, not a fit).
+    gate_false_alarm : the gates' false-alarm probability (in (0, 1); 1e-3, statistics): a
+        neighbour's fix whose innovation's chi-square (3 dof) exceeds its (1 - this) quantile
+        restarts that neighbour's slot from the fix alone and gives no range that epoch; a
+        range whose innovation exceeds the (1 - this) quantile of chi-square (1 dof) in
+        predicted sigmas (3.29 at 1e-3) is left out.
+    iterations : iterated-EKF relinearisations of an epoch's ranges (>= 1; 1 is the EKF).
+    fix_correlation : ``estimated`` (each fix stream's rho^ online, fg_refine.fixerror: the
+        own receiver's and, separately, each neighbour's as heard) or ``white`` (every fix
+        independent, the published world's model; the tests' linear reference).
+    """
+
+    accel_sigma_mps2: float = 0.426
+    speed_sigma_mps: float = 1.0
+    slots: int = 6
+    unreported_sigma_m: float = 10.0
+    huber_k: float = 1.345
+    gate_false_alarm: float = 1e-3
+    iterations: int = 4
+    fix_correlation: str = "estimated"
+
+    def __post_init__(self) -> None:
+        for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "huber_k"):
+            v.real(f"JointConfig.{name}", getattr(self, name), low=0.0, low_open=True)
+        v.integer("JointConfig.slots", self.slots, low=1)
+        v.integer("JointConfig.iterations", self.iterations, low=1)
+        v.real("JointConfig.gate_false_alarm", self.gate_false_alarm, low=0.0,
+               high=1.0, low_open=True, high_open=True)
+        v.choice("JointConfig.fix_correlation", self.fix_correlation, JOINT_FIX_CORRELATIONS)

@@ -17,6 +17,7 @@ from .run import (
 from .scenario import (
     ATTACKS,
     CENTRALIZED_PRESETS,
+    NODELESS_PRESETS,
     PRESETS,
     Adversary,
     Fixes,
@@ -39,6 +40,7 @@ __all__ = [
     "COLUMNS",
     "PRESETS",
     "CENTRALIZED_PRESETS",
+    "NODELESS_PRESETS",
     "STREAMS",
     "Adversary",
     "Fixes",

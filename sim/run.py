@@ -24,7 +24,13 @@ import fg_refine as fr
 
 from .bound import POSTERIOR_BOUND_MAX_UAVS, PosteriorBound
 from .epoch import Epoch, SimWorld, motion_rms_mps
-from .scenario import CENTRALIZED_PRESETS, CENTRALIZED_VIEW, Scenario, ScenarioError
+from .scenario import (
+    CENTRALIZED_PRESETS,
+    CENTRALIZED_VIEW,
+    NODELESS_PRESETS,
+    Scenario,
+    ScenarioError,
+)
 from .world import range_sigma
 
 if TYPE_CHECKING:  # pandas is imported where a frame is made: pool workers start without it
@@ -135,7 +141,8 @@ def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario)
 #: Measured cost of one UAV-epoch (docs/benchmarks.md, 2 cores): seconds by engine (the node's
 #: three, and the centralized presets' smoother), and bytes of the tidy arrays plus the epoch's
 #: working arrays per candidate message.
-SECONDS_PER_UAV_EPOCH = {"compiled": 1e-5, "batch": 1e-5, "gtsam": 5e-4, "centralized": 2.5e-3}
+SECONDS_PER_UAV_EPOCH = {"compiled": 1e-5, "batch": 1e-5, "gtsam": 5e-4, "centralized": 2.5e-3,
+                         "joint": 1e-4}
 #: The centre's cost with correlated fixes against white ones: each differenced fix is a
 #: gtsam.CustomFactor whose error is a Python callback (4 realistic runs: about 4 s a run
 #: against 1.3 s published, docs/benchmarks.md).
@@ -159,7 +166,9 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
     heard = max(1.0, min(n - 1.0, share * n))
     uav_epochs = float(runs) * w.epochs * n
     per_epoch = float(runs) * n * (3.0 * heard * BYTES_PER_MESSAGE + (n * 24.0 if n <= 200 else 0))
-    engine = "centralized" if scenario.refine.preset in CENTRALIZED_PRESETS else backend
+    preset = scenario.refine.preset
+    engine = "centralized" if preset in CENTRALIZED_PRESETS else \
+        "joint" if preset == "joint" else backend
     # a UAV's own view: n graphs, each with every state and fix but a share of the ranges
     view = CENTRALIZED_VIEW.get(scenario.refine.preset, "swarm")
     graphs, share = {"swarm": (1, 1.0), "own-ranges": (n, 1.0 / n),
@@ -176,11 +185,11 @@ def check_backend(scenario: Scenario, backend: str) -> None:
     node's solver engine, and a centralized preset runs no node."""
     if backend not in BACKENDS:
         raise ScenarioError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if backend != "batch" and scenario.refine.preset in CENTRALIZED_PRESETS:
+    if backend != "batch" and scenario.refine.preset in NODELESS_PRESETS:
         raise ScenarioError(
             f"backend={backend!r} selects the per-UAV node's solver engine; preset "
-            f"{scenario.refine.preset!r} runs no node (it always solves with GTSAM's "
-            "fixed-lag smoother): leave the backend at its default")
+            f"{scenario.refine.preset!r} runs no such node (it has one solver of its own): "
+            "leave the backend at its default")
 
 
 def check_footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> None:
@@ -489,6 +498,7 @@ class _Estimator:
         self.vel_cov = np.broadcast_to(scenario.fixes.velocity_sigma_mps**2 * np.eye(3),
                                        (b, 3, 3))
         self.central = scenario.refine.preset in CENTRALIZED_PRESETS
+        self.joint = scenario.refine.preset == "joint"
         self.smoother = False
         self.lead_s = 0.0  # how far ahead the last broadcasts are valid (s)
         if self.central:
@@ -499,6 +509,17 @@ class _Estimator:
                                              default_dt_s=scenario.world.dt_s)
             self.smoother = config.smoother
             self.with_covariance = False
+        elif self.joint:
+            if scenario.fixes.velocity_sigma_mps > 0:
+                raise ScenarioError("fixes.velocity_sigma_mps > 0 gives velocity readings, which "
+                                    "preset 'joint' does not use; set it to 0 or use another "
+                                    "preset")
+            config = scenario.refine.joint_config(platform_accel_sigma(scenario, sw.world),
+                                                  scenario.motion.init_speed_sigma_mps,
+                                                  scenario.links)
+            self.nodes = fr.JointSwarm(config, initial, initial_cov, id_space=sw.n,
+                                       default_dt_s=scenario.world.dt_s)
+            self.with_covariance = True
         else:
             config = node_config(scenario)
             self.nodes = fr.SwarmNodes(config, initial, initial_cov, id_space=sw.n,
@@ -518,6 +539,8 @@ class _Estimator:
         estimates carry no message)."""
         if self.central:
             return step.position, step.covariance, None
+        if self.joint:  # its raw fixes (NaN where none)
+            return (*self.nodes.broadcast(), None)
         position, covariance, independent, self.lead_s = self.nodes.broadcast(
             self.sw.scenario.world.dt_s)
         return position, covariance, independent
@@ -526,6 +549,9 @@ class _Estimator:
         b = self.b
         cand = _candidates(ep, b, self.with_covariance, self.lead_s)
         vel_cov = None if ep.measured_vel is None else self.vel_cov
+        if self.joint:  # velocity readings are not modelled by the joint node
+            return self.nodes.step(ep.available.reshape(b), ep.fix_pos.reshape(b, 3),
+                                   ep.fix_cov.reshape(b, 3, 3), cand, now=ep.now)
         if not self.central:  # malicious rows have no candidates: they keep their prior
             return self.nodes.step(ep.available.reshape(b), ep.fix_pos.reshape(b, 3),
                                    ep.fix_cov.reshape(b, 3, 3), np.full(b, ep.low_confidence),

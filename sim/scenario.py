@@ -30,6 +30,7 @@ __all__ = [
     "OWN_FIX_ATTACKS",
     "PRESETS",
     "CENTRALIZED_PRESETS",
+    "NODELESS_PRESETS",
 ]
 
 #: Adversary models the simulator knows (see sim/adversary.py for each model).
@@ -38,18 +39,22 @@ ATTACKS = ("spoofing", "covariance-lie", "range-enlarge", "range-reduce", "collu
 #: The attacks on the victims' own fixes (sim/adversary.py): ``fraction`` is then the share of
 #: UAVs that are victims, and no UAV is malicious.
 OWN_FIX_ATTACKS = ("gnss-drift", "gnss-jump", "gnss-regional", "gnss-denied")
-#: Refinement presets: the published method, this toolkit's default (both per-UAV nodes) and the
+#: Refinement presets: the published method, this toolkit's default (both per-UAV nodes), the
 #: centralized references (fg_refine.centralized: one fixed-lag smoother over the swarm, the
 #: smoother of its whole graph, or one filter per UAV over every fix and that UAV's own ranges,
-#: or those and the ranges of the UAVs it hears).
+#: or those and the ranges of the UAVs it hears) and ``joint`` (fg_refine.joint: a per-UAV
+#: node that carries its neighbours as states, fed their raw fixes; an alternative).
 PRESETS = ("paper", "default", "centralized", "centralized-smoother", "centralized-own-ranges",
-           "centralized-neighbourhood")
+           "centralized-neighbourhood", "joint")
 #: The presets that run the centre instead of a node per UAV, and the centre's view in each
 #: (fg_refine.CentralizedConfig.view).
 CENTRALIZED_VIEW = {"centralized": "swarm", "centralized-smoother": "swarm",
                     "centralized-own-ranges": "own-ranges",
                     "centralized-neighbourhood": "neighbourhood"}
 CENTRALIZED_PRESETS = tuple(CENTRALIZED_VIEW)
+#: The presets that run no fg_refine.NodeConfig (so no [refine] node key, no trust arm, no
+#: solver backend): the centre's and the joint node's.
+NODELESS_PRESETS = (*CENTRALIZED_PRESETS, "joint")
 
 
 class ScenarioError(FgRefineError):
@@ -327,7 +332,7 @@ def _check_type(key: str, value: Any, hint: Any) -> Any:
 def _refine_post_init(self) -> None:
     _check(self.preset in PRESETS, "refine.preset", self.preset, "one of " + ", ".join(PRESETS))
     _check(isinstance(self.trust, bool), "refine.trust", self.trust, "true or false")
-    if self.preset in CENTRALIZED_PRESETS:
+    if self.preset in NODELESS_PRESETS:
         _refuse_node_keys(self)
     for key, (_, _, hint) in REFINE_KEYS.items():
         value = getattr(self, key)
@@ -340,14 +345,15 @@ def _refine_post_init(self) -> None:
 
 
 def _refuse_node_keys(self) -> None:
-    """The centre runs no per-UAV node: a [refine] key of the node is an error naming it."""
+    """The centre and the joint node run no fg_refine.NodeConfig: a [refine] key of that node is
+    an error naming it."""
     given = [key for key in REFINE_KEYS if getattr(self, key) is not None]
     if not self.trust:
         given.insert(0, "trust")
     if given:
         raise ScenarioError(
-            f"refine.{given[0]} is an option of the per-UAV node; preset {self.preset!r} runs "
-            "none (the centre weighs every range itself: leave it out)")
+            f"refine.{given[0]} is an option of the per-UAV node (fg_refine.NodeConfig); "
+            f"preset {self.preset!r} runs none (it weighs every range itself: leave it out)")
 
 
 def _centralized_config(self, accel_sigma_mps2: float, speed_sigma_mps: float,
@@ -363,6 +369,17 @@ def _centralized_config(self, accel_sigma_mps2: float, speed_sigma_mps: float,
                                 fix_correlation_s=fix_correlation_s,
                                 smoother=self.preset == "centralized-smoother",
                                 view=CENTRALIZED_VIEW[self.preset])
+
+
+def _joint_config(self, accel_sigma_mps2: float, speed_sigma_mps: float, links: Links):
+    """The joint node's models (fg_refine.JointConfig) for preset ``joint``: the platform's
+    motion (sim.run derives sigma_a from the world, as for the centre), the world's spread of
+    initial speeds, the [links] budget as its slots. It reads none of the world's sensor-error
+    parameters: each fix stream's correlation is estimated online."""
+    import fg_refine as fr
+
+    return fr.JointConfig(accel_sigma_mps2=accel_sigma_mps2, speed_sigma_mps=speed_sigma_mps,
+                          slots=links.max_neighbours)
 
 
 def _node_config(self, links: Links, dt_s: float):
@@ -427,7 +444,7 @@ Refine = make_dataclass(
     + [(key, hint | None, field(default=None)) for key, (_, _, hint) in REFINE_KEYS.items()],
     frozen=True,
     namespace={"__post_init__": _refine_post_init, "node_config": _node_config,
-               "centralized_config": _centralized_config,
+               "centralized_config": _centralized_config, "joint_config": _joint_config,
                "__module__": __name__, "__doc__": _REFINE_DOC})
 
 

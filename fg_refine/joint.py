@@ -1,0 +1,417 @@
+"""A node that carries its neighbours as states: one Kalman filter per UAV over its own state and
+those of the k neighbours it hears, fed their raw fixes (an alternative to the default node;
+docs/methods.md, "The joint node").
+
+Why. The default takes a neighbour's broadcast estimate as a measurement of where it is. That
+estimate holds our own earlier broadcasts and repeats its own error from one epoch to the next,
+so the default grows its covariance by a tuned 10 m/s of message age to stay consistent, and
+throws most of it away. Here a UAV broadcasts its raw fix z_j (and the covariance Sigma_j its
+receiver reports), which holds nothing of anyone else's, and each receiver estimates the
+sender's state itself, with the cross-covariances the ranges create. Nothing is counted twice,
+so nothing is aged but by the motion model.
+
+State of UAV i: blocks b = 0 (itself) and b = 1..k (slots, each holding one neighbour), each
+x_b = (p_b, v_b, e_b) in R^9: position, velocity, and the error of that UAV's fixes, a first-order
+Gauss-Markov process of the reported covariance, e^t = rho e^{t-1} + w, Cov(w) = (1 - rho^2)
+Sigma (rho = 0: white). P is the joint (9 (k + 1))^2 covariance. One epoch t:
+
+1. Slots: the k best fresh links by quality q_ij keep their slot or take a free one; a slot
+   whose neighbour is no longer among them is marginalised out (its rows and columns dropped,
+   which is exact for a Gaussian). A new slot starts from the neighbour's fix alone (stamped
+   t - 1): p = z, e = 0, v = 0 with P_pp = Sigma (1 + EPS), P_ee = Sigma, P_pe = -Sigma (the
+   constraint p + e = z with e ~ N(0, Sigma)), P_vv = sigma_v^2 I, and no correlation with
+   anything: a raw fix is independent of all the node holds.
+2. Each kept slot's fix (stamped t - 1, so applied before the prediction): z = p + e + n,
+   n ~ N(0, EPS Sigma). A fix whose innovation's chi-square exceeds the gate restarts the slot
+   (step 1's start from that fix): the report contradicts everything heard before (a liar's
+   fresh lie, or a receiver that changed its error).
+3. Prediction to t: p += dt v, e *= rho, Q = sigma_a^2 [[dt^4/4, dt^3/2], [dt^3/2, dt^2]] on
+   (p, v) and (1 - rho^2) Sigma on e, for every block; rho = exp(-dt / tau) per fix stream,
+   estimated online from the second differences of that stream's fixes (fg_refine.fixerror).
+   A reported covariance more than REGIME_CHANGE away from the stream's last starts a new error
+   (e's correlations dropped, P_ee = Sigma).
+4. Own fix at t: the same update on block 0.
+5. Ranges at t: d_ij = ||p_0 - p_b|| + n, n ~ N(0, sigma_ij^2), an iterated EKF over all of the
+   epoch's ranges at once (``iterations`` relinearisations of the Gauss-Newton step on this
+   epoch's cost, which for fixed weights converges to its MAP; tests/test_joint.py holds it to
+   GTSAM's Gauss-Newton on the same graph). Each range's variance is sigma_ij^2 / w_ij, w_ij the
+   Huber weight of its innovation in units of its predicted sigma (at the prediction), plus the
+   range's second-order term 0.5 tr(A P_rel A P_rel), A = (I - u u^T) / d the range's Hessian and
+   P_rel the covariance of p_0 - p_b: when the geometry is uncertain a range carries less than its
+   linearisation says (measured: without it the filter is overconfident, ANEES 3.7).
+
+The refined state is block 0's (p, P_pp). Rows are grouped into swarms by ``row // id_space``
+(a run of the simulator); neighbours' ids index UAVs of the same swarm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _validation as v
+from .config import JointConfig
+from .errors import FgRefineError
+from .fixerror import FixCorrelation
+from .integrity import chi2_quantile
+from .node import MODE_CODES, REGIME_CHANGE, Candidates, SwarmStep
+
+__all__ = ["JointSwarm", "BLOCK", "EPS"]
+
+#: Entries per UAV block: position, velocity, fix error (3 each).
+BLOCK = 9
+#: The fix's own white share, a fraction of its reported covariance: numerics, so that the
+#: constraint p + e = z never makes the covariance singular (1e-4 of the variance changes no
+#: estimate by more than 1e-4 relative).
+EPS = 1e-4
+
+
+def _psd(p: np.ndarray) -> np.ndarray:
+    return 0.5 * (p + np.swapaxes(p, -1, -2))
+
+
+def _cv_noise(sigma_a: float, dt: float) -> np.ndarray:
+    """(6, 6) the constant-velocity process noise of (p, v) over dt seconds."""
+    e = np.eye(3)
+    return sigma_a**2 * np.block([[dt**4 / 4 * e, dt**3 / 2 * e], [dt**3 / 2 * e, dt**2 * e]])
+
+
+def predict(x, p, dt: float, sigma_a: float, rho, sigma):
+    """Every block of x (B, 9m) and P (B, 9m, 9m) carried dt seconds (step 3 of the module
+    docstring); rho (B, m) each block's fix-error correlation over dt, sigma (B, m, 3, 3) each
+    block's reported fix covariance (the stationary covariance of its error)."""
+    b, d = x.shape
+    m = d // BLOCK
+    x = x.reshape(b, m, 3, 3).copy()
+    x[:, :, 0] += dt * x[:, :, 1]
+    x[:, :, 2] *= rho[..., None]
+    pp = p.reshape(b, m, 3, 3, m, 3, 3).copy()
+    pp[:, :, 0] += dt * pp[:, :, 1]
+    pp[:, :, 2] *= rho[:, :, None, None, None, None]
+    pp[:, :, :, :, :, 0] += dt * pp[:, :, :, :, :, 1]
+    pp[:, :, :, :, :, 2] *= rho[:, None, None, None, :, None]
+    blocks = pp.reshape(b, m, BLOCK, m, BLOCK)
+    idx = np.arange(m)
+    q = np.zeros((b, m, BLOCK, BLOCK))
+    q[:, :, :6, :6] = _cv_noise(sigma_a, dt)
+    q[:, :, 6:, 6:] = (1.0 - rho**2)[..., None, None] * sigma
+    blocks[:, idx, :, idx, :] += np.swapaxes(q, 0, 1)
+    return x.reshape(b, d), pp.reshape(b, d, d)
+
+
+def fix_update(x, p, block, z, sigma, rows, gate: float = np.inf):
+    """Step 2 / 4: z (B, 3) = p + e + n of ``block`` (B,) ints, Cov(n) = EPS sigma, on ``rows``
+    (B,) bool. Returns (x, P, the rows whose innovation's chi-square exceeded ``gate``, which are
+    left as they were)."""
+    b = x.shape[0]
+    cols = block[:, None] * BLOCK + np.arange(3)
+    ar = np.arange(b)[:, None]
+    ph = np.swapaxes(p[ar, :, cols] + p[ar, :, cols + 6], 1, 2)   # P H^T (B, D, 3)
+    s = ph[ar, cols] + ph[ar, cols + 6] + EPS * sigma               # H P H^T + R
+    y = z - x[ar, cols] - x[ar, cols + 6]
+    s_inv = np.linalg.inv(np.where(rows[:, None, None], s, np.eye(3)))
+    chi2 = np.einsum("bi,bij,bj->b", y, s_inv, y)
+    bad = rows & (chi2 > gate)
+    ok = rows & ~bad
+    gain = ph @ s_inv
+    x = np.where(ok[:, None], x + np.einsum("bdi,bi->bd", gain, y), x)
+    p = np.where(ok[:, None, None], p - gain @ np.swapaxes(ph, 1, 2), p)
+    return x, _psd(p), bad
+
+
+def range_update(x, p, use, blk_a, blk_b, rng, sigma, iterations: int, huber_k: float,
+                 gate: float = np.inf):
+    """Step 5: ranges d (B, M) between the positions of blocks blk_a and blk_b (B, M) where
+    ``use``, sigma (B, M) m: an iterated EKF on all of them at once. A range whose innovation
+    exceeds ``gate`` predicted sigmas is left out. Returns (x, P, the Huber weights (B, M), 0
+    where unused or gated)."""
+    b, d = x.shape
+    m = use.shape[1]
+    ar = np.arange(b)[:, None, None]
+    ca = np.where(use, blk_a, 0)[..., None] * BLOCK + np.arange(3)
+    cb = np.where(use, blk_b, 1)[..., None] * BLOCK + np.arange(3)
+    flat = np.arange(b * m)[:, None]
+    p_rel = (p[ar[..., None], ca[..., None], ca[..., None, :]]
+             + p[ar[..., None], cb[..., None], cb[..., None, :]]
+             - p[ar[..., None], ca[..., None], cb[..., None, :]]
+             - p[ar[..., None], cb[..., None], ca[..., None, :]])  # (B, M, 3, 3)
+
+    def linearised(xi, keep):
+        """(H (B, M, D) zero where not kept, the residuals d - ||p_a - p_b|| and the
+        second-order variances) at xi."""
+        diff = xi[ar, ca] - xi[ar, cb]
+        dist = np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)
+        u = diff / dist[..., None]
+        h = np.zeros((b * m, d))
+        h[flat, ca.reshape(-1, 3)] = u.reshape(-1, 3)
+        h[flat, cb.reshape(-1, 3)] = -u.reshape(-1, 3)
+        h = np.where(keep[..., None], h.reshape(b, m, d), 0.0)
+        ap = ((np.eye(3) - u[..., :, None] * u[..., None, :]) / dist[..., None, None]) @ p_rel
+        return h, np.where(keep, rng - dist, 0.0), 0.5 * np.einsum("bmij,bmji->bm", ap, ap)
+
+    # Huber on each innovation at the prediction, in its predicted sigma; beyond the gate the
+    # range is left out. A down-weighted range's innovation variance grows by 1 / w, so its pull
+    # on the state is that of an innovation of k sigma whatever its size (bounded influence).
+    h, resid, curvature = linearised(x, use)
+    spread2 = np.einsum("bmd,bde,bme->bm", h, p, h) + sigma**2 + curvature
+    e = np.abs(resid) / np.sqrt(spread2)
+    keep = use & (e <= gate)
+    weight = np.where(keep, np.minimum(1.0, huber_k / np.maximum(e, 1e-12)), 0.0)
+    extra = np.where(keep, spread2 * (1.0 / np.maximum(weight, 1e-12) - 1.0), 0.0)
+    xi = x
+    for _ in range(iterations):
+        h, resid, curvature = linearised(xi, keep)
+        ph = p @ np.swapaxes(h, 1, 2)                                # (B, D, M)
+        r = np.where(keep, sigma**2 + curvature + extra, 1.0)
+        gain = ph @ np.linalg.inv(h @ ph + r[..., None] * np.eye(m))
+        xi = x + np.einsum("bdm,bm->bd", gain, resid + np.einsum("bmd,bd->bm", h, xi - x))
+    return xi, _psd(p - gain @ np.swapaxes(ph, 1, 2)), weight
+
+
+class JointSwarm:
+    """B joint nodes stepped together (the module docstring).
+
+    Parameters
+    ----------
+    config : JointConfig (None: its defaults).
+    initial_position (B, 3), initial_covariance (B, 3, 3) : each UAV's state before the first
+        epoch (finite: the joint node needs a start; its velocity starts at 0, sigma_v).
+    id_space : neighbour ids are integers in [0, id_space); row r's neighbour j is row
+        (r // id_space) * id_space + j of the same swarm.
+    default_dt_s : the epoch length (s) before two steps have given one.
+    """
+
+    splits = False  # no split-intersection part in its broadcasts (sim.run asks every node)
+
+    def __init__(self, config: JointConfig | None, initial_position, initial_covariance,
+                 id_space: int, default_dt_s: float = 1.0) -> None:
+        config = JointConfig() if config is None else config
+        if not isinstance(config, JointConfig):
+            raise FgRefineError(f"config must be a JointConfig or None, got {config!r}")
+        pos = np.asarray(initial_position, dtype=float)
+        cov = np.asarray(initial_covariance, dtype=float)
+        b = pos.shape[0]
+        if pos.shape != (b, 3) or cov.shape != (b, 3, 3) or not np.isfinite(pos).all() \
+                or not np.isfinite(cov).all():
+            raise FgRefineError("initial_position must be finite (B, 3) and initial_covariance "
+                                f"finite (B, 3, 3), got {pos.shape} and {cov.shape}")
+        self.config, self.id_space = config, v.integer("id_space", id_space, low=1)
+        self.default_dt_s = v.real("default_dt_s", default_dt_s, low=0.0, low_open=True)
+        k = config.slots
+        self.b, self.k, self.d = b, k, BLOCK * (k + 1)
+        self.x = np.zeros((b, self.d))
+        self.p = np.tile(np.eye(self.d), (b, 1, 1))
+        self.x[:, :3] = pos
+        self.p[:, :3, :3] = cov
+        self.p[:, 3:6, 3:6] = config.speed_sigma_mps**2 * np.eye(3)
+        self.p[:, 6:9, 6:9] = cov  # the first fix starts the own error afresh
+        self.slot_id = np.full((b, k), -1, dtype=np.int64)
+        #: each block's last reported fix covariance, and its trace (NaN: no fix yet)
+        self.sigma = np.tile(np.eye(3), (b, k + 1, 1, 1))
+        self.sigma[:, 0] = cov
+        self._trace = np.full((b, k + 1), np.nan)
+        white = config.fix_correlation == "white"
+        self._rho = None if white else FixCorrelation(b * (k + 1), config.accel_sigma_mps2)
+        self._gate = chi2_quantile(1.0 - config.gate_false_alarm, 3)
+        self._range_gate = float(np.sqrt(chi2_quantile(1.0 - config.gate_false_alarm, 1)))
+        self._last_now: float | None = None
+        self._restarted = np.zeros((b, k + 1), dtype=bool)  # blocks whose error started afresh
+        self._sent = (np.full((b, 3), np.nan), np.full((b, 3, 3), np.nan))
+
+    def broadcast(self):
+        """What each row tells its neighbours after its step: its raw fix of that step (B, 3)
+        and the covariance its receiver reported (B, 3, 3), NaN where it had none."""
+        return self._sent[0].copy(), self._sent[1].copy()
+
+    def _dt(self, now) -> float:
+        if now is None or self._last_now is None:
+            dt = self.default_dt_s
+        else:
+            dt = float(now) - self._last_now
+            if dt < 0.0:
+                raise FgRefineError(f"now = {now!r} s is before the previous step's "
+                                    f"{self._last_now!r} s; time must not run backwards")
+        if now is not None:
+            self._last_now = float(now)
+        return dt
+
+    def _marginalise(self, rows, slot: int) -> None:
+        """Slot ``slot`` of ``rows`` (B,) dropped: its rows and columns of P cleared."""
+        lo = BLOCK * (slot + 1)
+        self.p[rows, lo:lo + BLOCK, :] = 0.0
+        self.p[rows, :, lo:lo + BLOCK] = 0.0
+        self.p[rows, lo:lo + BLOCK, lo:lo + BLOCK] = np.eye(BLOCK)
+        self.x[rows, lo:lo + BLOCK] = 0.0
+        self._trace[rows, slot + 1] = np.nan
+
+    def _open(self, rows, slot: int, z, sigma) -> None:
+        """Slot ``slot`` of ``rows`` started from one fix z (B, 3), sigma (B, 3, 3) (step 1)."""
+        self._marginalise(rows, slot)
+        lo = BLOCK * (slot + 1)
+        r = np.flatnonzero(rows)
+        self.x[r, lo:lo + 3] = z[r]
+        s = sigma[r]
+        self.p[r, lo:lo + 3, lo:lo + 3] = s * (1.0 + EPS)
+        self.p[r, lo + 3:lo + 6, lo + 3:lo + 6] = self.config.speed_sigma_mps**2 * np.eye(3)
+        self.p[r, lo + 6:lo + 9, lo + 6:lo + 9] = s
+        self.p[r, lo:lo + 3, lo + 6:lo + 9] = -s
+        self.p[r, lo + 6:lo + 9, lo:lo + 3] = -s
+        self.sigma[r, slot + 1] = s
+        self._trace[r, slot + 1] = np.trace(s, axis1=1, axis2=2)
+
+    def _restart_error(self, rows, block: int, sigma) -> None:
+        """A new error process in ``block`` of ``rows``: e = 0, P_ee = sigma, e's correlations
+        dropped (the receiver changed its mode, and its error with it)."""
+        lo = BLOCK * block + 6
+        r = np.flatnonzero(rows)
+        self.p[r, lo:lo + 3, :] = 0.0
+        self.p[r, :, lo:lo + 3] = 0.0
+        self.p[r, lo:lo + 3, lo:lo + 3] = sigma[r]
+        self.x[r, lo:lo + 3] = 0.0
+
+    def _new_regime(self, rows, block, sigma) -> np.ndarray:
+        """Rows (of ``rows``) whose fix covariance sigma (B, 3, 3) starts a new error in their
+        ``block`` (B,): the first fix, or a trace more than REGIME_CHANGE from the last one's."""
+        trace = np.trace(sigma, axis1=1, axis2=2)
+        prev = self._trace[np.arange(self.b), block]
+        same = (trace <= REGIME_CHANGE * prev) & (prev <= REGIME_CHANGE * trace)
+        return rows & ~same
+
+    def _select(self, cand: Candidates):
+        """The k best fresh links by quality among those with a fix or a slot: (ids (B, k) -1
+        padded, position (B, k, 3), covariance (B, k, 3, 3), range, sigma (B, k), has_fix)."""
+        cfg, b, k = self.config, self.b, self.k
+        ids = np.asarray(cand.ids)
+        finite = np.isfinite(np.asarray(cand.position, dtype=float)).all(axis=-1)
+        slotted = ((ids[:, :, None] == self.slot_id[:, None, :]) & (ids[:, :, None] >= 0)).any(-1)
+        usable = (ids >= 0) & (finite | slotted)
+        order = np.argsort(np.where(usable, -cand.quality, np.inf), axis=1, kind="stable")[:, :k]
+        if order.shape[1] < k:
+            order = np.concatenate([order, np.zeros((b, k - order.shape[1]), dtype=int)], 1)
+        ar = np.arange(b)[:, None]
+        keep = usable[ar, order] & (np.arange(k) < usable.shape[1])
+        cov = np.full((b, k, 3, 3), np.nan) if cand.covariance is None \
+            else np.asarray(cand.covariance, dtype=float)[ar, order]
+        none = np.isnan(cov).any(axis=(-1, -2))
+        cov = np.where(none[..., None, None], cfg.unreported_sigma_m**2 * np.eye(3), cov)
+        return (np.where(keep, ids[ar, order], -1), np.asarray(cand.position)[ar, order], cov,
+                np.asarray(cand.range)[ar, order], np.asarray(cand.sigma)[ar, order],
+                keep & finite[ar, order])
+
+    def _assign(self, ids, position, cov, has_fix):
+        """Step 1: slots kept, dropped and opened. Returns (the slot of each column (B, k), -1
+        where none; the columns whose slot opened this epoch)."""
+        match = (self.slot_id[:, :, None] == ids[:, None, :]) & (ids[:, None, :] >= 0)
+        for s in np.flatnonzero((~match.any(-1) & (self.slot_id >= 0)).any(0)):
+            rows = ~match[:, s].any(-1) & (self.slot_id[:, s] >= 0)
+            self._marginalise(rows, s)
+            self.slot_id[rows, s] = -1
+        new = (ids >= 0) & ~match.any(1) & has_fix
+        slot_of = np.where(match.any(1), match.argmax(1), -1)
+        # the m-th new column of a row takes the row's m-th free slot
+        free = self.slot_id < 0
+        free_rank = np.cumsum(free, axis=1) - 1
+        new_rank = np.cumsum(new, axis=1) - 1
+        for c in np.flatnonzero(new.any(0)):
+            rows = new[:, c]
+            s = np.argmax((free_rank == new_rank[:, c, None]) & free, axis=1)
+            for slot in np.unique(s[rows]):
+                r = rows & (s == slot)
+                self._open(r, slot, position[:, c], cov[:, c])
+                self.slot_id[r, slot] = ids[r, c]
+            slot_of[rows, c] = s[rows]
+        return slot_of, new
+
+    def _neighbour_fixes(self, slot_of, opened, position, cov, has_fix):
+        """Step 2: each kept slot's fix; a new error where its covariance changed regime, a
+        restart where it fails the gate. Returns (the blocks that had a fix (B, k + 1), those
+        fixes (B, k + 1, 3), the columns whose fix failed the gate (B, k)); marks the blocks
+        whose error started afresh in ``_restarted``."""
+        b, k = self.b, self.k
+        fixed, z_all = np.zeros((b, k + 1), dtype=bool), np.zeros((b, k + 1, 3))
+        jumped = np.zeros((b, k), dtype=bool)
+        rows, cols = np.nonzero(opened)
+        fixed[rows, slot_of[rows, cols] + 1] = True
+        self._restarted[rows, slot_of[rows, cols] + 1] = True
+        z_all[rows, slot_of[rows, cols] + 1] = position[rows, cols]
+        for c in range(k):
+            rows = has_fix[:, c] & ~opened[:, c] & (slot_of[:, c] >= 0)
+            if not rows.any():
+                continue
+            block = np.where(rows, slot_of[:, c] + 1, 1)
+            z, sigma = np.where(rows[:, None], position[:, c], 0.0), cov[:, c]
+            regime = self._new_regime(rows, block, sigma)
+            for blk in np.unique(block[regime]):
+                self._restart_error(regime & (block == blk), blk, sigma)
+            self.x, self.p, bad = fix_update(self.x, self.p, block, z, sigma, rows, self._gate)
+            for blk in np.unique(block[bad]):
+                self._open(bad & (block == blk), blk - 1, z, sigma)
+            r = np.flatnonzero(rows)
+            self.sigma[r, block[r]] = sigma[r]
+            self._trace[r, block[r]] = np.trace(sigma[r], axis1=1, axis2=2)
+            fixed[r, block[r]] = True
+            z_all[r, block[r]] = z[r]
+            self._restarted[r, block[r]] |= (regime | bad)[r]
+            jumped[:, c] = bad
+        return fixed, z_all, jumped
+
+    def _correlations(self, fixed, z, dt: float) -> np.ndarray:
+        """rho (B, k + 1) of every block's fix error over dt, after this epoch's fixes z
+        (B, k + 1, 3) where ``fixed``: each stream's own estimate (fg_refine.fixerror), 0 with
+        ``fix_correlation = "white"``."""
+        b, m = self.b, self.k + 1
+        if self._rho is None:
+            return np.zeros((b, m))
+        self._rho.observe(fixed.reshape(-1), z.reshape(-1, 3), self.sigma.reshape(-1, 3, 3),
+                          (self._restarted & fixed).reshape(-1), dt)
+        return self._rho.rho(dt).reshape(b, m)
+
+    def step(self, fix_available, fix_position, fix_covariance, cand: Candidates,
+             now: float | None = None) -> SwarmStep:
+        """One epoch for every row (the module docstring): the fix of this epoch (rows without
+        one ignore their ``fix_*`` entries; a NaN covariance: reported none) and the messages
+        heard, each a neighbour's raw fix of the last epoch (:meth:`broadcast`) with the range
+        measured to it now."""
+        cfg, b = self.config, self.b
+        dt = self._dt(now)
+        fa = np.asarray(fix_available, dtype=bool)
+        fpos = np.where(fa[:, None], np.asarray(fix_position, dtype=float), 0.0)
+        fcov = np.asarray(fix_covariance, dtype=float)
+        fcov = np.where(np.isnan(fcov).any(axis=(1, 2))[:, None, None] | ~fa[:, None, None],
+                        cfg.unreported_sigma_m**2 * np.eye(3), fcov)
+        ids, position, cov, rng, sigma, has_fix = self._select(cand)
+        slot_of, opened = self._assign(ids, position, cov, has_fix)
+        self._restarted = np.zeros((b, self.k + 1), dtype=bool)
+        fixed, z, jumped = self._neighbour_fixes(slot_of, opened, position, cov, has_fix)
+        own = np.zeros(b, dtype=int)
+        regime = self._new_regime(fa, own, fcov)
+        self._restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
+        rho = self._correlations(fixed, z, dt)
+        self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2, rho, self.sigma)
+        self._restart_error(regime, 0, fcov)
+        self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa)
+        self.sigma[fa, 0] = fcov[fa]
+        self._trace[fa, 0] = np.trace(fcov[fa], axis1=1, axis2=2)
+        prior_pos, prior_cov = self.x[:, :3].copy(), self.p[:, :3, :3].copy()
+        # a neighbour whose fix just contradicted its past gives no range this epoch
+        heard = (slot_of >= 0) & (ids >= 0) & ~jumped
+        self.x, self.p, weight = range_update(self.x, self.p, heard, np.zeros_like(slot_of),
+                                              slot_of + 1, rng, sigma, cfg.iterations,
+                                              cfg.huber_k, self._range_gate)
+        used = weight > 0
+        self._sent = (np.where(fa[:, None], fpos, np.nan),
+                      np.where(fa[:, None, None], np.asarray(fix_covariance, dtype=float),
+                               np.nan))
+        return self._result(prior_pos, prior_cov, fa, ids, weight, used)
+
+    def _result(self, prior_pos, prior_cov, fix_available, ids, weight, used) -> SwarmStep:
+        """The epoch as a node's SwarmStep: nobody is flagged or checked (the gate and the
+        Huber weights are this node's robustness), no own-fix test."""
+        b, k = self.b, self.k
+        mode = np.where(fix_available, MODE_CODES["fix"], MODE_CODES["loss"])
+        n_used = used.sum(axis=1)
+        return SwarmStep(self.x[:, :3].copy(), _psd(self.p[:, :3, :3]).copy(), mode, prior_pos,
+                         prior_cov, ids, np.where(used, weight, 0.0),
+                         np.zeros((b, k), dtype=bool), used, n_used,
+                         np.where(n_used > 0, self.config.iterations, 0), np.ones(b, dtype=bool),
+                         np.zeros(b), np.full((b, 1), -1, dtype=np.int64),
+                         np.zeros((b, 1), dtype=bool), np.zeros(b, dtype=bool))

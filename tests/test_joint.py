@@ -1,0 +1,320 @@
+"""The joint node (fg_refine.joint): its prediction and fix updates held to dense textbook
+matrices written here, its range update to GTSAM's Gauss-Newton on the same graph, its slots,
+gate and broadcasts, its preset in the simulator, and its errors."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import fg_refine as fr
+import sim
+from fg_refine.joint import BLOCK, EPS, fix_update, predict, range_update
+from fg_refine.node import Candidates
+
+
+def _random_cov(rng, d):
+    a = rng.normal(size=(d, d))
+    return a @ a.T + d * np.eye(d)
+
+
+def _dense_transition(dt, rho):
+    """F of every block (p, v, e): p' = p + dt v, v' = v, e' = rho e, as one dense matrix."""
+    m = rho.size
+    f = np.zeros((BLOCK * m, BLOCK * m))
+    for j in range(m):
+        lo = BLOCK * j
+        f[lo:lo + 6, lo:lo + 6] = np.block([[np.eye(3), dt * np.eye(3)],
+                                            [np.zeros((3, 3)), np.eye(3)]])
+        f[lo + 6:lo + 9, lo + 6:lo + 9] = rho[j] * np.eye(3)
+    return f
+
+
+def test_prediction_is_the_dense_transition():
+    """predict's block arithmetic equals F P F^T + Q with F and Q written out densely: constant
+    velocity with white acceleration on (p, v), Gauss-Markov on e, for several blocks at once."""
+    rng = np.random.default_rng(3)
+    m, dt, sa = 3, 0.7, 0.4
+    x = rng.normal(size=(2, BLOCK * m))
+    p = np.stack([_random_cov(rng, BLOCK * m) for _ in range(2)])
+    rho = rng.uniform(0, 1, size=(2, m))
+    sigma = np.stack([[_random_cov(rng, 3) for _ in range(m)] for _ in range(2)])
+    xp, pp = predict(x, p, dt, sa, rho, sigma)
+    for r in range(2):
+        f = _dense_transition(dt, rho[r])
+        q = np.zeros_like(f)
+        for j in range(m):
+            lo = BLOCK * j
+            for a in range(3):
+                q[lo + a, lo + a] = sa**2 * dt**4 / 4
+                q[lo + a, lo + 3 + a] = q[lo + 3 + a, lo + a] = sa**2 * dt**3 / 2
+                q[lo + 3 + a, lo + 3 + a] = sa**2 * dt**2
+            q[lo + 6:lo + 9, lo + 6:lo + 9] = (1 - rho[r, j] ** 2) * sigma[r, j]
+        np.testing.assert_allclose(xp[r], f @ x[r], atol=1e-12)
+        np.testing.assert_allclose(pp[r], f @ p[r] @ f.T + q, atol=1e-10)
+
+
+def test_fix_update_is_the_kalman_update_of_position_plus_error():
+    """fix_update of one block equals the textbook Kalman update with H = [I 0 I] on that
+    block and R = EPS Sigma; rows not asked stay as they were; a gated row is left alone."""
+    rng = np.random.default_rng(5)
+    m = 3
+    x = rng.normal(size=(3, BLOCK * m))
+    p = np.stack([_random_cov(rng, BLOCK * m) for _ in range(3)])
+    z = rng.normal(size=(3, 3))
+    sigma = np.stack([_random_cov(rng, 3) for _ in range(3)])
+    block = np.array([2, 1, 0])
+    rows = np.array([True, False, True])
+    xu, pu, bad = fix_update(x, p, block, z, sigma, rows)
+    assert not bad.any()
+    for r in (0, 2):
+        h = np.zeros((3, BLOCK * m))
+        lo = BLOCK * block[r]
+        h[:, lo:lo + 3] = h[:, lo + 6:lo + 9] = np.eye(3)
+        s = h @ p[r] @ h.T + EPS * sigma[r]
+        k = p[r] @ h.T @ np.linalg.inv(s)
+        np.testing.assert_allclose(xu[r], x[r] + k @ (z[r] - h @ x[r]), atol=1e-10)
+        np.testing.assert_allclose(pu[r], p[r] - k @ h @ p[r], atol=1e-9)
+    np.testing.assert_array_equal(xu[1], x[1])
+    np.testing.assert_array_equal(pu[1], p[1])
+    far = z + 1e4
+    xg, pg, bad = fix_update(x, p, block, far, sigma, rows, gate=16.0)
+    np.testing.assert_array_equal(bad, rows)
+    np.testing.assert_array_equal(xg, x)
+
+
+def _curvature(p, a_cols, b_cols, diff):
+    """0.5 tr(A P_rel A P_rel), A = (I - u u^T) / d: the range's second-order variance."""
+    p_rel = (p[np.ix_(a_cols, a_cols)] + p[np.ix_(b_cols, b_cols)] - p[np.ix_(a_cols, b_cols)]
+             - p[np.ix_(b_cols, a_cols)])
+    d = np.linalg.norm(diff)
+    u = diff / d
+    a = (np.eye(3) - np.outer(u, u)) / d
+    return 0.5 * np.trace(a @ p_rel @ a @ p_rel)
+
+
+def test_range_update_is_gtsams_gauss_newton_on_the_same_graph():
+    """Converged, the iterated EKF is the MAP of its epoch: a prior N(x0, P0) on the whole state
+    and one range factor per range (variance sigma^2 + the second-order term, which the filter
+    takes at its last iterate: here at its answer),
+    solved by GTSAM's Gauss-Newton on one vector variable, with GTSAM's marginal covariance."""
+    gtsam = pytest.importorskip("gtsam")
+    rng = np.random.default_rng(11)
+    m = 3
+    d = BLOCK * m
+    x0 = np.zeros(d)
+    x0[BLOCK:BLOCK + 3] = [12.0, 1.0, -2.0]
+    x0[2 * BLOCK:2 * BLOCK + 3] = [-3.0, 9.0, 4.0]
+    p0 = _random_cov(rng, d) * 0.05
+    truth = x0 + rng.multivariate_normal(np.zeros(d), p0)
+    pairs = [(0, 1), (0, 2), (1, 2)]
+    sig = np.array([0.5, 0.6, 0.4])
+    rng_m = np.array([np.linalg.norm(truth[BLOCK * a:BLOCK * a + 3]
+                                     - truth[BLOCK * b:BLOCK * b + 3]) for a, b in pairs])
+    use = np.ones((1, 3), dtype=bool)
+    blk_a, blk_b = np.array([[a for a, _ in pairs]]), np.array([[b for _, b in pairs]])
+    x, p, w = range_update(x0[None], p0[None], use, blk_a, blk_b, rng_m[None], sig[None], 40,
+                           1e9)
+    np.testing.assert_array_equal(w, 1.0)
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    key = 0
+    values.insert(key, x0)
+    graph.add(gtsam.PriorFactorVector(key, x0, gtsam.noiseModel.Gaussian.Covariance(p0)))
+    for (a, b), dist, s in zip(pairs, rng_m, sig, strict=True):
+        ca, cb = np.arange(3) + BLOCK * a, np.arange(3) + BLOCK * b
+        var = s**2 + _curvature(p0, ca, cb, x[0, ca] - x[0, cb])
+
+        def error(factor, v, jac, ca=ca, cb=cb, dist=dist):
+            xv = v.atVector(factor.keys()[0])
+            diff = xv[ca] - xv[cb]
+            h = np.linalg.norm(diff)
+            if jac is not None:
+                j = np.zeros((1, d))
+                j[0, ca], j[0, cb] = diff / h, -diff / h
+                jac[0] = j
+            return np.array([h - dist])
+
+        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, np.sqrt(var)), [key],
+                                     error))
+    params = gtsam.GaussNewtonParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    params.setMaxIterations(100)
+    solved = gtsam.GaussNewtonOptimizer(graph, values, params).optimize()
+    np.testing.assert_allclose(x[0], solved.atVector(key), atol=1e-7)
+    np.testing.assert_allclose(p[0], gtsam.Marginals(graph, solved).marginalCovariance(key),
+                               atol=1e-7)
+
+
+def test_range_update_weighs_an_outlier_by_huber():
+    """A range 30 sigma off gets the Huber weight k / e at the prediction, the others 1."""
+    d = BLOCK * 2
+    x0 = np.zeros((1, d))
+    x0[0, BLOCK:BLOCK + 3] = [10.0, 0.0, 0.0]
+    p0 = np.eye(d)[None] * 0.01
+    spread = np.sqrt(2 * 0.01 + 0.25)  # the range's predicted sigma (no curvature along x)
+    _, _, w = range_update(x0, p0, np.array([[True, True]]), np.zeros((1, 2), int),
+                           np.ones((1, 2), int), np.array([[10.0, 10.0 + 30 * spread]]),
+                           np.array([[0.5, 0.5]]), 1, 1.345)
+    assert w[0, 0] == 1.0
+    assert w[0, 1] == pytest.approx(1.345 / 30, rel=1e-3)
+
+
+def _cand(ids, pos, cov, rng, quality=None):
+    ids = np.atleast_2d(ids)
+    b, c = ids.shape
+    q = np.full((b, c), 0.5) if quality is None else np.atleast_2d(quality)
+    return Candidates(ids, np.asarray(pos, float).reshape(b, c, 3), np.asarray(rng, float)
+                      .reshape(b, c), np.full((b, c), 0.5), q, np.zeros((b, c)),
+                      np.asarray(cov, float).reshape(b, c, 3, 3))
+
+
+def _white_filter(p0, cov0, speed, sa, dt, fixes, fix_cov):
+    """A textbook constant-velocity Kalman filter on (p, v) whose fixes measure p with
+    covariance (1 + EPS) Sigma: the joint node's own block with white fixes and no one heard."""
+    f = np.block([[np.eye(3), dt * np.eye(3)], [np.zeros((3, 3)), np.eye(3)]])
+    q = sa**2 * np.block([[dt**4 / 4 * np.eye(3), dt**3 / 2 * np.eye(3)],
+                          [dt**3 / 2 * np.eye(3), dt**2 * np.eye(3)]])
+    x = np.concatenate([p0, np.zeros(3)])
+    p = np.zeros((6, 6))
+    p[:3, :3], p[3:, 3:] = cov0, speed**2 * np.eye(3)
+    h = np.hstack([np.eye(3), np.zeros((3, 3))])
+    for z in fixes:
+        x, p = f @ x, f @ p @ f.T + q
+        k = p @ h.T @ np.linalg.inv(h @ p @ h.T + (1 + EPS) * fix_cov)
+        x, p = x + k @ (z - h @ x), (np.eye(6) - k @ h) @ p
+    return x[:3], p[:3, :3]
+
+
+def test_alone_with_white_fixes_it_is_the_constant_velocity_kalman_filter():
+    rng = np.random.default_rng(2)
+    cfg = fr.JointConfig(accel_sigma_mps2=0.3, speed_sigma_mps=1.2, slots=2,
+                         fix_correlation="white")
+    cov0, fix_cov = np.diag([4.0, 4.0, 9.0]), np.diag([2.0, 3.0, 5.0])
+    node = fr.JointSwarm(cfg, np.zeros((1, 3)), cov0[None], id_space=4)
+    fixes = [rng.normal(size=3) * 2 + [0.5 * t, 0, 0] for t in range(6)]
+    empty = _cand([[-1]], np.zeros(3), np.eye(3), [0.0])
+    for t, z in enumerate(fixes):
+        step = node.step([True], z[None], fix_cov[None], empty, now=float(t))
+    want_x, want_p = _white_filter(np.zeros(3), cov0, 1.2, 0.3, 1.0, fixes, fix_cov)
+    np.testing.assert_allclose(step.position[0], want_x, atol=1e-9)
+    np.testing.assert_allclose(step.covariance[0], want_p, atol=1e-9)
+
+
+def _two_uavs(cfg=None, epochs=6, jump_at=None):
+    """Row 0 hears row 1 (id 1) of the same swarm each epoch; row 1 hears nobody. Returns the
+    nodes and the last step."""
+    cfg = cfg or fr.JointConfig(slots=2)
+    truth = np.array([[0.0, 0.0, 10.0], [8.0, 3.0, 10.0]])
+    rng = np.random.default_rng(7)
+    cov = np.eye(3) * 4.0
+    node = fr.JointSwarm(cfg, truth + rng.normal(size=(2, 3)), np.stack([cov, cov]), 2)
+    sent_pos, sent_cov = node.broadcast()
+    step = None
+    for t in range(epochs):
+        fixes = truth + rng.normal(size=(2, 3)) * 2.0
+        report = truth[1] + rng.normal(size=3) * 2.0 if t == 0 else sent_pos[1].copy()
+        if jump_at is not None and t == jump_at:
+            report = report + [100.0, 0.0, 0.0]
+        cand = Candidates(np.array([[1], [-1]]), np.array([[report], [[0.0, 0.0, 0.0]]]),
+                          np.array([[np.linalg.norm(truth[0] - truth[1])], [0.0]]),
+                          np.array([[0.5], [1.0]]), np.array([[0.6], [0.0]]),
+                          np.zeros((2, 1)), np.array([[cov], [np.eye(3)]]))
+        step = node.step([True, True], fixes, np.stack([cov, cov]), cand, now=float(t))
+        sent_pos, sent_cov = node.broadcast()
+    return node, step
+
+
+def test_a_neighbour_heard_is_a_slot_correlated_with_us_and_the_broadcast_is_the_raw_fix():
+    node, step = _two_uavs()
+    assert node.slot_id[0, 0] == 1 and (node.slot_id[0, 1:] == -1).all()
+    cross = node.p[0, :3, BLOCK:BLOCK + 3]
+    assert np.abs(cross).max() > 1e-3          # the ranges correlate us with the neighbour
+    assert step.used[0, 0] and step.n_used[0] == 1 and step.n_used[1] == 0
+    # alone, row 1 is the filter of its own fixes; with one range row 0 is more certain
+    assert np.trace(step.covariance[0]) < np.trace(step.covariance[1])
+    pos, cov = node.broadcast()
+    assert np.isfinite(pos).all() and np.allclose(cov, 4.0 * np.eye(3))
+
+
+def test_a_report_that_jumps_restarts_the_slot_instead_of_dragging_us():
+    _, calm = _two_uavs(epochs=6)
+    node, jumped = _two_uavs(epochs=6, jump_at=5)
+    lo = BLOCK
+    assert node.x[0, lo] > 50.0                        # the slot restarted at the new report
+    assert np.abs(node.p[0, :3, lo:lo + 3]).max() < np.abs(node.p[0, :3, :3]).max()
+    assert np.linalg.norm(jumped.position[0] - calm.position[0]) < 1.0
+
+
+def test_a_neighbour_no_longer_heard_is_marginalised_and_its_slot_reused():
+    cfg = fr.JointConfig(slots=1, fix_correlation="white")
+    cov = np.eye(3)
+    node = fr.JointSwarm(cfg, np.zeros((3, 3)), np.stack([cov] * 3), 3)
+    for t, heard in enumerate((1, 1, 2)):
+        pos = np.array([[[5.0, 0, 0]], [[0.0, 0, 0]], [[0.0, 0, 0]]])
+        ids = np.array([[heard], [-1], [-1]])
+        cand = Candidates(ids, pos, np.array([[5.0], [0.0], [0.0]]), np.full((3, 1), 0.5),
+                          np.full((3, 1), 0.5), np.zeros((3, 1)), np.stack([[cov]] * 3))
+        node.step([True] * 3, np.zeros((3, 3)), np.stack([cov] * 3), cand, now=float(t))
+    assert node.slot_id[0, 0] == 2
+    np.testing.assert_allclose(node.x[0, BLOCK:BLOCK + 3], [5.0, 0, 0], atol=5.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 4))
+def test_the_joint_covariance_stays_symmetric_positive_definite(seed, slots):
+    rng = np.random.default_rng(seed)
+    n = 5
+    cfg = fr.JointConfig(slots=slots)
+    truth = rng.uniform(0, 20, size=(n, 3))
+    node = fr.JointSwarm(cfg, truth + rng.normal(size=(n, 3)), np.tile(np.eye(3) * 9, (n, 1, 1)),
+                         n)
+    sent, _ = node.broadcast()
+    sent = truth.copy()
+    for t in range(4):
+        ids = np.array([[j for j in range(n) if j != i] for i in range(n)])
+        dist = np.linalg.norm(truth[:, None] - truth[ids], axis=-1)
+        cov = np.tile(np.eye(3) * 4, (n, n - 1, 1, 1))
+        cand = Candidates(ids, sent[ids], dist + rng.normal(size=dist.shape) * 0.5,
+                          np.full(dist.shape, 0.5), rng.uniform(size=dist.shape),
+                          np.zeros(dist.shape), cov)
+        have = rng.uniform(size=n) < 0.8
+        node.step(have, truth + rng.normal(size=(n, 3)) * 2, np.tile(np.eye(3) * 4, (n, 1, 1)),
+                  cand, now=float(t))
+        sent, _ = node.broadcast()
+        sent = np.where(np.isfinite(sent), sent, np.nan)
+    np.testing.assert_allclose(node.p, np.swapaxes(node.p, 1, 2), atol=1e-9)
+    assert np.linalg.eigvalsh(node.p).min() > 0.0
+
+
+def test_joint_preset_beats_the_fix_consistently_in_the_published_world():
+    s = sim.Scenario().with_(refine={"preset": "joint"}, adversary={"fraction": 0.0})
+    out = sim.run_many_arrays(s, list(range(6)), columns=["refined_err", "local_err",
+                                                          "refined_nees"], cramer_rao=False)
+    post = slice(10, None)
+    assert np.nanmean(out["refined_err"][:, post]) < 0.75 * np.nanmean(out["local_err"][:, post])
+    assert 2.0 < np.nanmean(out["refined_nees"][:, post]) < 4.5
+
+
+def test_joint_bad_input():
+    with pytest.raises(fr.FgRefineError, match="slots"):
+        fr.JointConfig(slots=0)
+    with pytest.raises(fr.FgRefineError, match="fix_correlation"):
+        fr.JointConfig(fix_correlation="pink")
+    with pytest.raises(fr.FgRefineError, match="gate_false_alarm"):
+        fr.JointConfig(gate_false_alarm=1.0)
+    with pytest.raises(fr.FgRefineError, match="finite"):
+        fr.JointSwarm(None, np.full((1, 3), np.nan), np.eye(3)[None], 2)
+    node = fr.JointSwarm(None, np.zeros((1, 3)), np.eye(3)[None], 2)
+    empty = _cand([[-1]], np.zeros(3), np.eye(3), [0.0])
+    node.step([False], np.zeros((1, 3)), np.eye(3)[None], empty, now=5.0)
+    with pytest.raises(fr.FgRefineError, match="backwards"):
+        node.step([False], np.zeros((1, 3)), np.eye(3)[None], empty, now=4.0)
+    with pytest.raises(sim.ScenarioError, match="trust"):
+        sim.Scenario().with_(refine={"preset": "joint", "trust": False})
+    with pytest.raises(sim.ScenarioError, match="backend"):
+        sim.run_many_arrays(sim.Scenario().with_(refine={"preset": "joint"}), [0],
+                            backend="gtsam")
+    with pytest.raises(sim.ScenarioError, match="velocity_sigma_mps"):
+        sim.run_many_arrays(sim.Scenario().with_(refine={"preset": "joint"},
+                                                 fixes={"velocity_sigma_mps": 0.1}), [0])
