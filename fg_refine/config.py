@@ -16,6 +16,7 @@ from typing import ClassVar
 
 from . import _validation as v
 from .errors import FgRefineError
+from .planar import OFFSET_PRIOR_M
 
 __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCALES",
            "FLAG_RULES", "WEIGHT_RULES", "TRUST_REFERENCES", "FUSIONS", "FIX_CORRELATIONS",
@@ -626,6 +627,10 @@ class JointConfig(_Validated):
         range whose innovation exceeds the (1 - this) quantile of chi-square (1 dof) in
         predicted sigmas (3.29 at 1e-3) is left out.
     iterations : iterated-EKF relinearisations of an epoch's ranges (>= 1; 1 is the EKF).
+    offset_prior_m : sigma (m, > 0) of the prior on each link's constant range offset, a state
+        of the slot it ranges to (estimated online, learned again when the slot reopens): the
+        planar node's prior for an uncalibrated radio (fg_refine.planar.OFFSET_PRIOR_M: antenna
+        delays give offsets of metres), a sensor judgement shared by both.
     fix_correlation : ``estimated`` (each fix stream's rho^ online, fg_refine.fixerror: the
         own receiver's and, separately, each neighbour's as heard) or ``white`` (every fix
         independent, the published world's model; the tests' linear reference).
@@ -638,10 +643,12 @@ class JointConfig(_Validated):
     huber_k: float = 1.345
     gate_false_alarm: float = 1e-3
     iterations: int = 4
+    offset_prior_m: float = OFFSET_PRIOR_M
     fix_correlation: str = "estimated"
 
     def __post_init__(self) -> None:
-        for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "huber_k"):
+        for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "huber_k",
+                     "offset_prior_m"):
             v.real(f"JointConfig.{name}", getattr(self, name), low=0.0, low_open=True)
         v.integer("JointConfig.slots", self.slots, low=1)
         v.integer("JointConfig.iterations", self.iterations, low=1)

@@ -11,34 +11,39 @@ sender's state itself, with the cross-covariances the ranges create. Nothing is 
 so nothing is aged but by the motion model.
 
 State of UAV i: blocks b = 0 (itself) and b = 1..k (slots, each holding one neighbour), each
-x_b = (p_b, v_b, e_b) in R^9: position, velocity, and the error of that UAV's fixes, a first-order
-Gauss-Markov process of the reported covariance, e^t = rho e^{t-1} + w, Cov(w) = (1 - rho^2)
-Sigma (rho = 0: white). P is the joint (9 (k + 1))^2 covariance. One epoch t:
+x_b = (p_b, v_b, e_b, o_b) in R^10: position, velocity, the error of that UAV's fixes (a
+first-order Gauss-Markov process of the reported covariance, e^t = rho e^{t-1} + w,
+Cov(w) = (1 - rho^2) Sigma; rho = 0: white) and o_b, the constant offset of the range i measures
+to b (UWB antenna delays; prior N(0, offset_prior_m^2), learned while the slot lives; o_0 is
+never observed). P is the joint (10 (k + 1))^2 covariance. One epoch t:
 
 1. Slots: the k best fresh links by quality q_ij keep their slot or take a free one; a slot
    whose neighbour is no longer among them is marginalised out (its rows and columns dropped,
    which is exact for a Gaussian). A new slot starts from the neighbour's fix alone (stamped
-   t - 1): p = z, e = 0, v = 0 with P_pp = Sigma (1 + EPS), P_ee = Sigma, P_pe = -Sigma (the
-   constraint p + e = z with e ~ N(0, Sigma)), P_vv = sigma_v^2 I, and no correlation with
-   anything: a raw fix is independent of all the node holds.
+   t - 1): p = z, e = 0, v = 0, o = 0 with P_pp = Sigma (1 + EPS), P_ee = Sigma, P_pe = -Sigma
+   (the constraint p + e = z with e ~ N(0, Sigma)), P_vv = sigma_v^2 I, P_oo = offset_prior_m^2,
+   and no correlation with anything: a raw fix is independent of all the node holds.
 2. Each kept slot's fix (stamped t - 1, so applied before the prediction): z = p + e + n,
    n ~ N(0, EPS Sigma). A fix whose innovation's chi-square exceeds the gate restarts the slot
    (step 1's start from that fix): the report contradicts everything heard before (a liar's
    fresh lie, or a receiver that changed its error).
-3. Prediction to t: p += dt v, e *= rho, Q = sigma_a^2 [[dt^4/4, dt^3/2], [dt^3/2, dt^2]] on
-   (p, v) and (1 - rho^2) Sigma on e, for every block; rho = exp(-dt / tau) per fix stream,
-   estimated online from the second differences of that stream's fixes (fg_refine.fixerror).
-   A reported covariance more than REGIME_CHANGE away from the stream's last starts a new error
-   (e's correlations dropped, P_ee = Sigma).
+3. Prediction to t: p += dt v, e *= rho, o unchanged; Q = sigma_a^2 [[dt^4/4, dt^3/2],
+   [dt^3/2, dt^2]] on (p, v) and (1 - rho^2) Sigma on e, for every block; rho = exp(-dt / tau)
+   per fix stream, estimated online from the second differences of that stream's fixes
+   (fg_refine.fixerror). A reported covariance more than REGIME_CHANGE away from the stream's
+   last starts a new error (e's correlations dropped, P_ee = Sigma).
 4. Own fix at t: the same update on block 0.
-5. Ranges at t: d_ij = ||p_0 - p_b|| + n, n ~ N(0, sigma_ij^2), an iterated EKF over all of the
-   epoch's ranges at once (``iterations`` relinearisations of the Gauss-Newton step on this
-   epoch's cost, which for fixed weights converges to its MAP; tests/test_joint.py holds it to
-   GTSAM's Gauss-Newton on the same graph). Each range's variance is sigma_ij^2 / w_ij, w_ij the
-   Huber weight of its innovation in units of its predicted sigma (at the prediction), plus the
-   range's second-order term 0.5 tr(A P_rel A P_rel), A = (I - u u^T) / d the range's Hessian and
-   P_rel the covariance of p_0 - p_b: when the geometry is uncertain a range carries less than its
-   linearisation says (measured: without it the filter is overconfident, ANEES 3.7).
+5. Ranges at t: d_ib = ||p_0 - p_b|| + o_b + n, n ~ N(0, sigma_ib^2), an iterated EKF over all
+   of the epoch's ranges at once (``iterations`` relinearisations of the Gauss-Newton step on
+   this epoch's cost, which for fixed weights converges to its MAP; tests/test_joint.py holds it
+   to GTSAM's Gauss-Newton on the same graph). A range's variance is sigma_ib^2 plus its
+   second-order term 0.5 tr(A P_rel A P_rel), A = (I - u u^T) / d the range's Hessian and P_rel
+   the covariance of p_0 - p_b: when the geometry is uncertain a range carries less than its
+   linearisation says (measured: without it the filter is overconfident, ANEES 3.7). Its
+   innovation in units of its predicted sigma (at the prediction) gives its Huber weight w; a
+   down-weighted range's innovation variance is the predicted one over w (bounded influence: it
+   pulls as an innovation of k sigma would), and a range beyond the gate, or to a neighbour
+   whose fix just failed its gate, is left out.
 
 The refined state is block 0's (p, P_pp). Rows are grouped into swarms by ``row // id_space``
 (a run of the simulator); neighbours' ids index UAVs of the same swarm.
@@ -57,8 +62,9 @@ from .node import MODE_CODES, REGIME_CHANGE, Candidates, SwarmStep
 
 __all__ = ["JointSwarm", "BLOCK", "EPS"]
 
-#: Entries per UAV block: position, velocity, fix error (3 each).
-BLOCK = 9
+#: Entries per UAV block: position, velocity, fix error (3 each), the range offset of the link
+#: to it.
+BLOCK = 10
 #: The fix's own white share, a fraction of its reported covariance: numerics, so that the
 #: constraint p + e = z never makes the covariance singular (1e-4 of the variance changes no
 #: estimate by more than 1e-4 relative).
@@ -81,20 +87,19 @@ def predict(x, p, dt: float, sigma_a: float, rho, sigma):
     block's reported fix covariance (the stationary covariance of its error)."""
     b, d = x.shape
     m = d // BLOCK
-    x = x.reshape(b, m, 3, 3).copy()
-    x[:, :, 0] += dt * x[:, :, 1]
-    x[:, :, 2] *= rho[..., None]
-    pp = p.reshape(b, m, 3, 3, m, 3, 3).copy()
-    pp[:, :, 0] += dt * pp[:, :, 1]
-    pp[:, :, 2] *= rho[:, :, None, None, None, None]
-    pp[:, :, :, :, :, 0] += dt * pp[:, :, :, :, :, 1]
-    pp[:, :, :, :, :, 2] *= rho[:, None, None, None, :, None]
-    blocks = pp.reshape(b, m, BLOCK, m, BLOCK)
+    x = x.reshape(b, m, BLOCK).copy()
+    x[:, :, 0:3] += dt * x[:, :, 3:6]
+    x[:, :, 6:9] *= rho[..., None]
+    pp = p.reshape(b, m, BLOCK, m, BLOCK).copy()
+    pp[:, :, 0:3] += dt * pp[:, :, 3:6]
+    pp[:, :, 6:9] *= rho[:, :, None, None, None]
+    pp[..., 0:3] += dt * pp[..., 3:6]
+    pp[..., 6:9] *= rho[:, None, None, :, None]
     idx = np.arange(m)
     q = np.zeros((b, m, BLOCK, BLOCK))
     q[:, :, :6, :6] = _cv_noise(sigma_a, dt)
-    q[:, :, 6:, 6:] = (1.0 - rho**2)[..., None, None] * sigma
-    blocks[:, idx, :, idx, :] += np.swapaxes(q, 0, 1)
+    q[:, :, 6:9, 6:9] = (1.0 - rho**2)[..., None, None] * sigma
+    pp[:, idx, :, idx, :] += np.swapaxes(q, 0, 1)
     return x.reshape(b, d), pp.reshape(b, d, d)
 
 
@@ -144,9 +149,12 @@ def range_update(x, p, use, blk_a, blk_b, rng, sigma, iterations: int, huber_k: 
         h = np.zeros((b * m, d))
         h[flat, ca.reshape(-1, 3)] = u.reshape(-1, 3)
         h[flat, cb.reshape(-1, 3)] = -u.reshape(-1, 3)
+        h[flat[:, 0], (cb[..., 0] + 9).reshape(-1)] = 1.0  # the link's offset, in block b
         h = np.where(keep[..., None], h.reshape(b, m, d), 0.0)
         ap = ((np.eye(3) - u[..., :, None] * u[..., None, :]) / dist[..., None, None]) @ p_rel
-        return h, np.where(keep, rng - dist, 0.0), 0.5 * np.einsum("bmij,bmji->bm", ap, ap)
+        offset = xi[ar[..., 0], cb[..., 0] + 9]
+        return (h, np.where(keep, rng - dist - offset, 0.0),
+                0.5 * np.einsum("bmij,bmji->bm", ap, ap))
 
     # Huber on each innovation at the prediction, in its predicted sigma; beyond the gate the
     # range is left out. A down-weighted range's innovation variance grows by 1 / w, so its pull
@@ -255,6 +263,7 @@ class JointSwarm:
         self.p[r, lo + 6:lo + 9, lo + 6:lo + 9] = s
         self.p[r, lo:lo + 3, lo + 6:lo + 9] = -s
         self.p[r, lo + 6:lo + 9, lo:lo + 3] = -s
+        self.p[r, lo + 9, lo + 9] = self.config.offset_prior_m**2
         self.sigma[r, slot + 1] = s
         self._trace[r, slot + 1] = np.trace(s, axis1=1, axis2=2)
 

@@ -142,7 +142,11 @@ def _crlb(truth, fix_available, fix_cov, honest_sel, nb_truth, nb_cov, scenario)
 #: three, and the centralized presets' smoother), and bytes of the tidy arrays plus the epoch's
 #: working arrays per candidate message.
 SECONDS_PER_UAV_EPOCH = {"compiled": 1e-5, "batch": 1e-5, "gtsam": 5e-4, "centralized": 2.5e-3,
-                         "joint": 1e-4}
+                         "joint": 3e-4}
+#: The joint node's peak memory per UAV (bytes): its (10 (k + 1))^2 covariance and the range
+#: update's temporaries (measured 180 KB a UAV between 1,000 and 4,000 UAVs with k = 6,
+#: docs/benchmarks.md).
+JOINT_BYTES_PER_UAV = 2e5
 #: The centre's cost with correlated fixes against white ones: each differenced fix is a
 #: gtsam.CustomFactor whose error is a Python callback (4 realistic runs: about 4 s a run
 #: against 1.3 s published, docs/benchmarks.md).
@@ -175,6 +179,8 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
                      "neighbourhood": (n, min(1.0, (1.0 + heard) / n))}[view]
     slower = CORRELATED_FIX_COST if engine == "centralized" and scenario.fixes.correlation_s \
         else 1.0
+    if preset == "joint":
+        per_epoch += float(runs) * n * JOINT_BYTES_PER_UAV
     return (uav_epochs * BYTES_PER_UAV_EPOCH + per_epoch,
             uav_epochs * SECONDS_PER_UAV_EPOCH[engine] * graphs * slower
             * (1.0 + share * heard / 3.0))

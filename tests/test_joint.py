@@ -19,7 +19,8 @@ def _random_cov(rng, d):
 
 
 def _dense_transition(dt, rho):
-    """F of every block (p, v, e): p' = p + dt v, v' = v, e' = rho e, as one dense matrix."""
+    """F of every block (p, v, e, o): p' = p + dt v, v' = v, e' = rho e, o' = o, as one dense
+    matrix."""
     m = rho.size
     f = np.zeros((BLOCK * m, BLOCK * m))
     for j in range(m):
@@ -27,6 +28,7 @@ def _dense_transition(dt, rho):
         f[lo:lo + 6, lo:lo + 6] = np.block([[np.eye(3), dt * np.eye(3)],
                                             [np.zeros((3, 3)), np.eye(3)]])
         f[lo + 6:lo + 9, lo + 6:lo + 9] = rho[j] * np.eye(3)
+        f[lo + 9, lo + 9] = 1.0
     return f
 
 
@@ -95,8 +97,9 @@ def _curvature(p, a_cols, b_cols, diff):
 
 def test_range_update_is_gtsams_gauss_newton_on_the_same_graph():
     """Converged, the iterated EKF is the MAP of its epoch: a prior N(x0, P0) on the whole state
-    and one range factor per range (variance sigma^2 + the second-order term, which the filter
-    takes at its last iterate: here at its answer),
+    and one range factor per range, ||p_a - p_b|| + o_b (the offset of the link, in block b),
+    with variance sigma^2 + the second-order term (which the filter takes at its last iterate:
+    here at its answer),
     solved by GTSAM's Gauss-Newton on one vector variable, with GTSAM's marginal covariance."""
     gtsam = pytest.importorskip("gtsam")
     rng = np.random.default_rng(11)
@@ -130,9 +133,9 @@ def test_range_update_is_gtsams_gauss_newton_on_the_same_graph():
             h = np.linalg.norm(diff)
             if jac is not None:
                 j = np.zeros((1, d))
-                j[0, ca], j[0, cb] = diff / h, -diff / h
+                j[0, ca], j[0, cb], j[0, cb[0] + 9] = diff / h, -diff / h, 1.0
                 jac[0] = j
-            return np.array([h - dist])
+            return np.array([h + xv[cb[0] + 9] - dist])
 
         graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, np.sqrt(var)), [key],
                                      error))
@@ -152,7 +155,7 @@ def test_range_update_weighs_an_outlier_by_huber():
     x0 = np.zeros((1, d))
     x0[0, BLOCK:BLOCK + 3] = [10.0, 0.0, 0.0]
     p0 = np.eye(d)[None] * 0.01
-    spread = np.sqrt(2 * 0.01 + 0.25)  # the range's predicted sigma (no curvature along x)
+    spread = np.sqrt(3 * 0.01 + 0.25)  # both positions and the offset, no curvature along x
     _, _, w = range_update(x0, p0, np.array([[True, True]]), np.zeros((1, 2), int),
                            np.ones((1, 2), int), np.array([[10.0, 10.0 + 30 * spread]]),
                            np.array([[0.5, 0.5]]), 1, 1.345)
@@ -201,7 +204,7 @@ def test_alone_with_white_fixes_it_is_the_constant_velocity_kalman_filter():
     np.testing.assert_allclose(step.covariance[0], want_p, atol=1e-9)
 
 
-def _two_uavs(cfg=None, epochs=6, jump_at=None):
+def _two_uavs(cfg=None, epochs=6, jump_at=None, range_bias=0.0):
     """Row 0 hears row 1 (id 1) of the same swarm each epoch; row 1 hears nobody. Returns the
     nodes and the last step."""
     cfg = cfg or fr.JointConfig(slots=2)
@@ -217,7 +220,8 @@ def _two_uavs(cfg=None, epochs=6, jump_at=None):
         if jump_at is not None and t == jump_at:
             report = report + [100.0, 0.0, 0.0]
         cand = Candidates(np.array([[1], [-1]]), np.array([[report], [[0.0, 0.0, 0.0]]]),
-                          np.array([[np.linalg.norm(truth[0] - truth[1])], [0.0]]),
+                          np.array([[np.linalg.norm(truth[0] - truth[1]) + range_bias
+                                     + rng.normal() * 0.5], [0.0]]),
                           np.array([[0.5], [1.0]]), np.array([[0.6], [0.0]]),
                           np.zeros((2, 1)), np.array([[cov], [np.eye(3)]]))
         step = node.step([True, True], fixes, np.stack([cov, cov]), cand, now=float(t))
@@ -235,6 +239,16 @@ def test_a_neighbour_heard_is_a_slot_correlated_with_us_and_the_broadcast_is_the
     assert np.trace(step.covariance[0]) < np.trace(step.covariance[1])
     pos, cov = node.broadcast()
     assert np.isfinite(pos).all() and np.allclose(cov, 4.0 * np.eye(3))
+
+
+def test_a_links_constant_range_offset_is_learned():
+    """A range 1.5 m long on every epoch: the slot's offset state finds it from the fixes."""
+    node, _ = _two_uavs(epochs=60, range_bias=1.5)
+    lo = BLOCK
+    offset, sd = node.x[0, lo + 9], np.sqrt(node.p[0, lo + 9, lo + 9])
+    assert abs(offset - 1.5) < 3 * sd and sd < 0.5 * fr.JointConfig().offset_prior_m
+    unbiased, _ = _two_uavs(epochs=60)
+    assert abs(unbiased.x[0, lo + 9]) < 3 * sd
 
 
 def test_a_report_that_jumps_restarts_the_slot_instead_of_dragging_us():
@@ -318,3 +332,19 @@ def test_joint_bad_input():
     with pytest.raises(sim.ScenarioError, match="velocity_sigma_mps"):
         sim.run_many_arrays(sim.Scenario().with_(refine={"preset": "joint"},
                                                  fixes={"velocity_sigma_mps": 0.1}), [0])
+
+
+def test_the_footprint_counts_the_joint_covariances():
+    """The joint node holds a (10 (k + 1))^2 covariance per UAV: the estimate counts it, so a
+    swarm too big for the machine is refused before it starts."""
+    from sim.run import JOINT_BYTES_PER_UAV, _memory_bytes, check_footprint, footprint
+    base = sim.Scenario().with_(world={"n_uavs": 1000, "box_m": 232.0})
+    joint = base.with_(refine={"preset": "joint"})
+    assert footprint(joint)[0] - footprint(base)[0] == pytest.approx(1000 * JOINT_BYTES_PER_UAV)
+    assert JOINT_BYTES_PER_UAV > 8 * (BLOCK * (fr.JointConfig().slots + 1)) ** 2
+    world = {"n_uavs": 150_000, "box_m": 1233.0}  # the published density
+    check_footprint(base.with_(world=world))   # the default's node fits in 24 GiB and more
+    if _memory_bytes() >= footprint(joint.with_(world=world))[0]:
+        pytest.skip("this machine holds even the joint node's 150,000 covariances")
+    with pytest.raises(fr.FgRefineError, match="GiB"):
+        check_footprint(joint.with_(world=world))
