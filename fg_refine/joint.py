@@ -82,9 +82,10 @@ def _cv_noise(sigma_a: float, dt: float) -> np.ndarray:
 
 
 def predict(x, p, dt: float, sigma_a: float, rho, sigma):
-    """Every block of x (B, 9m) and P (B, 9m, 9m) carried dt seconds (step 3 of the module
-    docstring); rho (B, m) each block's fix-error correlation over dt, sigma (B, m, 3, 3) each
-    block's reported fix covariance (the stationary covariance of its error)."""
+    """Every block of x (B, 10m) and P (B, 10m, 10m) carried dt seconds (step 3 of the module
+    docstring: p += dt v, e *= rho, o unchanged); rho (B, m) each block's fix-error correlation
+    over dt, sigma (B, m, 3, 3) each block's reported fix covariance (the stationary covariance
+    of its error)."""
     b, d = x.shape
     m = d // BLOCK
     x = x.reshape(b, m, BLOCK).copy()
@@ -197,7 +198,7 @@ class JointSwarm:
             raise FgRefineError(f"config must be a JointConfig or None, got {config!r}")
         pos = np.asarray(initial_position, dtype=float)
         cov = np.asarray(initial_covariance, dtype=float)
-        b = pos.shape[0]
+        b = pos.shape[0] if pos.ndim else 0
         if pos.shape != (b, 3) or cov.shape != (b, 3, 3) or not np.isfinite(pos).all() \
                 or not np.isfinite(cov).all():
             raise FgRefineError("initial_position must be finite (B, 3) and initial_covariance "
@@ -381,10 +382,16 @@ class JointSwarm:
         heard, each a neighbour's raw fix of the last epoch (:meth:`broadcast`) with the range
         measured to it now."""
         cfg, b = self.config, self.b
-        dt = self._dt(now)
         fa = np.asarray(fix_available, dtype=bool)
-        fpos = np.where(fa[:, None], np.asarray(fix_position, dtype=float), 0.0)
-        fcov = np.asarray(fix_covariance, dtype=float)
+        fpos, fcov = np.asarray(fix_position, dtype=float), np.asarray(fix_covariance, dtype=float)
+        ids = np.asarray(cand.ids)
+        if fa.shape != (b,) or fpos.shape != (b, 3) or fcov.shape != (b, 3, 3) \
+                or ids.ndim != 2 or ids.shape[0] != b:
+            raise FgRefineError(f"step needs fix_available (B,), fix_position (B, 3), "
+                                f"fix_covariance (B, 3, 3) and candidates of B rows, B = {b}; "
+                                f"got {fa.shape}, {fpos.shape}, {fcov.shape} and {ids.shape}")
+        dt = self._dt(now)
+        fpos = np.where(fa[:, None], fpos, 0.0)
         fcov = np.where(np.isnan(fcov).any(axis=(1, 2))[:, None, None] | ~fa[:, None, None],
                         cfg.unreported_sigma_m**2 * np.eye(3), fcov)
         ids, position, cov, rng, sigma, has_fix = self._select(cand)

@@ -324,6 +324,8 @@ def test_joint_bad_input():
     node.step([False], np.zeros((1, 3)), np.eye(3)[None], empty, now=5.0)
     with pytest.raises(fr.FgRefineError, match="backwards"):
         node.step([False], np.zeros((1, 3)), np.eye(3)[None], empty, now=4.0)
+    with pytest.raises(fr.FgRefineError, match=r"fix_position \(B, 3\)"):
+        node.step([False], np.zeros(3), np.eye(3)[None], empty, now=6.0)
     with pytest.raises(sim.ScenarioError, match="trust"):
         sim.Scenario().with_(refine={"preset": "joint", "trust": False})
     with pytest.raises(sim.ScenarioError, match="backend"):
