@@ -94,7 +94,7 @@ def replay_murp(trials: dict[str, rd.MurpTrial], presets: Sequence[str] = ("pape
         for preset in presets:
             s = murp_scenario(trial.time_s.size, preset, fix_sigma_m, spoofer, spoof_box_m,
                               len(trial.vehicles), speed_limit_mps)
-            # the nodes on their GTSAM engine; the centre has its own (GTSAM) solver
+            # the nodes on their GTSAM engine; the centre and the joint node have their own
             backend = "batch" if preset in sim.NODELESS_PRESETS else "gtsam"
             rows = sim.run_many_lockstep(s, seeds, world=world, backend=backend,
                                          cramer_rao=False)

@@ -29,6 +29,10 @@ __all__ = ["KERNELS", "COVARIANCE_RULES", "NEIGHBOUR_UNCERTAINTY", "RESIDUAL_SCA
 KERNELS: dict[str, float | None] = {"none": None, "huber": 1.345, "cauchy": 2.3849,
                                     "tukey": 4.6851}
 
+#: The per-axis sigma (m) given to a fix reported without a covariance, by the centre and the
+#: joint node (the default's ``unreported_variance_m2`` is its square): a judgement, not a fit.
+UNREPORTED_SIGMA_M = 10.0
+
 #: ``damped``: Sigma^ = (H + eps I)^-1 with H the normal matrix of the last linearisation
 #: (Algorithm 1 line 13, the published rule). ``marginal``: Sigma^ = H(p^)^-1, the marginal
 #: covariance of x at the returned estimate (neighbour positions held fixed), no damping.
@@ -469,7 +473,7 @@ class NodeConfig(_Validated):
     """
 
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(
-        unreported_variance_m2=100.0))
+        unreported_variance_m2=UNREPORTED_SIGMA_M**2))
     trust: TrustConfig = field(default_factory=TrustConfig)
     motion: MotionModel = field(default_factory=ConstantVelocity)
     gamma_boot: float = 1.0
@@ -582,7 +586,7 @@ class CentralizedConfig(_Validated):
 
     accel_sigma_mps2: float = 0.2
     speed_sigma_mps: float = 1.0
-    unreported_sigma_m: float = 10.0
+    unreported_sigma_m: float = UNREPORTED_SIGMA_M
     lag_s: float = 10.0
     smoother: bool = False
     view: str = "swarm"
@@ -639,8 +643,8 @@ class JointConfig(_Validated):
     accel_sigma_mps2: float = 0.426
     speed_sigma_mps: float = 1.0
     slots: int = 6
-    unreported_sigma_m: float = 10.0
-    huber_k: float = 1.345
+    unreported_sigma_m: float = UNREPORTED_SIGMA_M
+    huber_k: float = KERNELS["huber"]
     gate_false_alarm: float = 1e-3
     iterations: int = 4
     offset_prior_m: float = OFFSET_PRIOR_M

@@ -58,7 +58,7 @@ from .config import JointConfig
 from .errors import FgRefineError
 from .fixerror import FixCorrelation
 from .integrity import chi2_quantile
-from .node import MODE_CODES, REGIME_CHANGE, Candidates, SwarmStep
+from .node import MODE_CODES, Candidates, SwarmStep, new_regime
 
 __all__ = ["JointSwarm", "BLOCK", "EPS"]
 
@@ -214,16 +214,16 @@ class JointSwarm:
         self.p[:, 3:6, 3:6] = config.speed_sigma_mps**2 * np.eye(3)
         self.p[:, 6:9, 6:9] = cov  # the first fix starts the own error afresh
         self.slot_id = np.full((b, k), -1, dtype=np.int64)
-        #: each block's last reported fix covariance, and its trace (NaN: no fix yet)
+        #: each block's last reported fix covariance, and whether it has had a fix since its
+        #: block (re)started
         self.sigma = np.tile(np.eye(3), (b, k + 1, 1, 1))
         self.sigma[:, 0] = cov
-        self._trace = np.full((b, k + 1), np.nan)
+        self._seen = np.zeros((b, k + 1), dtype=bool)
         white = config.fix_correlation == "white"
         self._rho = None if white else FixCorrelation(b * (k + 1), config.accel_sigma_mps2)
         self._gate = chi2_quantile(1.0 - config.gate_false_alarm, 3)
         self._range_gate = float(np.sqrt(chi2_quantile(1.0 - config.gate_false_alarm, 1)))
         self._last_now: float | None = None
-        self._restarted = np.zeros((b, k + 1), dtype=bool)  # blocks whose error started afresh
         self._sent = (np.full((b, 3), np.nan), np.full((b, 3, 3), np.nan))
 
     def broadcast(self):
@@ -250,7 +250,7 @@ class JointSwarm:
         self.p[rows, :, lo:lo + BLOCK] = 0.0
         self.p[rows, lo:lo + BLOCK, lo:lo + BLOCK] = np.eye(BLOCK)
         self.x[rows, lo:lo + BLOCK] = 0.0
-        self._trace[rows, slot + 1] = np.nan
+        self._seen[rows, slot + 1] = False
 
     def _open(self, rows, slot: int, z, sigma) -> None:
         """Slot ``slot`` of ``rows`` started from one fix z (B, 3), sigma (B, 3, 3) (step 1)."""
@@ -266,7 +266,7 @@ class JointSwarm:
         self.p[r, lo + 6:lo + 9, lo:lo + 3] = -s
         self.p[r, lo + 9, lo + 9] = self.config.offset_prior_m**2
         self.sigma[r, slot + 1] = s
-        self._trace[r, slot + 1] = np.trace(s, axis1=1, axis2=2)
+        self._seen[r, slot + 1] = True
 
     def _restart_error(self, rows, block: int, sigma) -> None:
         """A new error process in ``block`` of ``rows``: e = 0, P_ee = sigma, e's correlations
@@ -280,11 +280,11 @@ class JointSwarm:
 
     def _new_regime(self, rows, block, sigma) -> np.ndarray:
         """Rows (of ``rows``) whose fix covariance sigma (B, 3, 3) starts a new error in their
-        ``block`` (B,): the first fix, or a trace more than REGIME_CHANGE from the last one's."""
-        trace = np.trace(sigma, axis1=1, axis2=2)
-        prev = self._trace[np.arange(self.b), block]
-        same = (trace <= REGIME_CHANGE * prev) & (prev <= REGIME_CHANGE * trace)
-        return rows & ~same
+        ``block`` (B,) (fg_refine.node.new_regime against the block's last fix)."""
+        ar = np.arange(self.b)
+        last = np.where(self._seen[ar, block],
+                        np.trace(self.sigma[ar, block], axis1=1, axis2=2), np.nan)
+        return new_regime(rows, sigma, last)
 
     def _select(self, cand: Candidates):
         """The k best fresh links by quality among those with a fix or a slot: (ids (B, k) -1
@@ -334,14 +334,14 @@ class JointSwarm:
     def _neighbour_fixes(self, slot_of, opened, position, cov, has_fix):
         """Step 2: each kept slot's fix; a new error where its covariance changed regime, a
         restart where it fails the gate. Returns (the blocks that had a fix (B, k + 1), those
-        fixes (B, k + 1, 3), the columns whose fix failed the gate (B, k)); marks the blocks
-        whose error started afresh in ``_restarted``."""
+        fixes (B, k + 1, 3), the blocks whose error started afresh (B, k + 1), the columns whose
+        fix failed the gate (B, k))."""
         b, k = self.b, self.k
         fixed, z_all = np.zeros((b, k + 1), dtype=bool), np.zeros((b, k + 1, 3))
-        jumped = np.zeros((b, k), dtype=bool)
+        restarted, jumped = np.zeros((b, k + 1), dtype=bool), np.zeros((b, k), dtype=bool)
         rows, cols = np.nonzero(opened)
         fixed[rows, slot_of[rows, cols] + 1] = True
-        self._restarted[rows, slot_of[rows, cols] + 1] = True
+        restarted[rows, slot_of[rows, cols] + 1] = True
         z_all[rows, slot_of[rows, cols] + 1] = position[rows, cols]
         for c in range(k):
             rows = has_fix[:, c] & ~opened[:, c] & (slot_of[:, c] >= 0)
@@ -357,22 +357,22 @@ class JointSwarm:
                 self._open(bad & (block == blk), blk - 1, z, sigma)
             r = np.flatnonzero(rows)
             self.sigma[r, block[r]] = sigma[r]
-            self._trace[r, block[r]] = np.trace(sigma[r], axis1=1, axis2=2)
+            self._seen[r, block[r]] = True
             fixed[r, block[r]] = True
             z_all[r, block[r]] = z[r]
-            self._restarted[r, block[r]] |= (regime | bad)[r]
+            restarted[r, block[r]] |= (regime | bad)[r]
             jumped[:, c] = bad
-        return fixed, z_all, jumped
+        return fixed, z_all, restarted, jumped
 
-    def _correlations(self, fixed, z, dt: float) -> np.ndarray:
+    def _correlations(self, fixed, z, restarted, dt: float) -> np.ndarray:
         """rho (B, k + 1) of every block's fix error over dt, after this epoch's fixes z
-        (B, k + 1, 3) where ``fixed``: each stream's own estimate (fg_refine.fixerror), 0 with
-        ``fix_correlation = "white"``."""
+        (B, k + 1, 3) where ``fixed`` (a stream differenced afresh where ``restarted``): each
+        stream's own estimate (fg_refine.fixerror), 0 with ``fix_correlation = "white"``."""
         b, m = self.b, self.k + 1
         if self._rho is None:
             return np.zeros((b, m))
         self._rho.observe(fixed.reshape(-1), z.reshape(-1, 3), self.sigma.reshape(-1, 3, 3),
-                          (self._restarted & fixed).reshape(-1), dt)
+                          (restarted & fixed).reshape(-1), dt)
         return self._rho.rho(dt).reshape(b, m)
 
     def step(self, fix_available, fix_position, fix_covariance, cand: Candidates,
@@ -396,17 +396,17 @@ class JointSwarm:
                         cfg.unreported_sigma_m**2 * np.eye(3), fcov)
         ids, position, cov, rng, sigma, has_fix = self._select(cand)
         slot_of, opened = self._assign(ids, position, cov, has_fix)
-        self._restarted = np.zeros((b, self.k + 1), dtype=bool)
-        fixed, z, jumped = self._neighbour_fixes(slot_of, opened, position, cov, has_fix)
+        fixed, z, restarted, jumped = self._neighbour_fixes(slot_of, opened, position, cov,
+                                                            has_fix)
         own = np.zeros(b, dtype=int)
         regime = self._new_regime(fa, own, fcov)
-        self._restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
-        rho = self._correlations(fixed, z, dt)
+        restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
+        rho = self._correlations(fixed, z, restarted, dt)
         self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2, rho, self.sigma)
         self._restart_error(regime, 0, fcov)
         self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa)
         self.sigma[fa, 0] = fcov[fa]
-        self._trace[fa, 0] = np.trace(fcov[fa], axis1=1, axis2=2)
+        self._seen[fa, 0] = True
         prior_pos, prior_cov = self.x[:, :3].copy(), self.p[:, :3, :3].copy()
         # a neighbour whose fix just contradicted its past gives no range this epoch
         heard = (slot_of >= 0) & (ids >= 0) & ~jumped

@@ -65,6 +65,16 @@ MODE_CODES = {name: code for code, name in enumerate(MODES)}
 #: changes it 16-fold; an honest receiver's report drifts far less between two epochs.
 REGIME_CHANGE = 2.0
 
+
+def new_regime(fix_available, fix_covariance, last_trace) -> np.ndarray:
+    """(B,) the rows whose fix starts a new accuracy regime: the first fix (``last_trace`` NaN),
+    or a reported variance (the trace of ``fix_covariance`` (B, 3, 3)) more than REGIME_CHANGE
+    away from the last fix's ``last_trace`` (B,) (the receiver changed its mode, and its error
+    with it)."""
+    trace = np.trace(np.asarray(fix_covariance, dtype=float), axis1=1, axis2=2)
+    same = (trace <= REGIME_CHANGE * last_trace) & (last_trace <= REGIME_CHANGE * trace)
+    return np.asarray(fix_available, dtype=bool) & ~same
+
 #: A multilaterated start rests on the very ranges the graph then uses, so its covariance (the
 #: range information at the solution) is inflated by this before it becomes the prior: it is
 #: mostly a starting point (the published gamma_boot).
@@ -239,12 +249,9 @@ class SwarmNodes:
         return mode, fix_covariance * np.where(low, cfg.gamma_boot, 1.0)[:, None, None]
 
     def _new_regime(self, fix_available, fix_covariance) -> np.ndarray:
-        """Rows whose fix starts a new accuracy regime: the first fix, or a reported variance
-        (trace) more than REGIME_CHANGE away from the last fix's (the receiver changed its
-        mode, and its error with it)."""
-        trace = np.trace(np.asarray(fix_covariance, dtype=float), axis1=1, axis2=2)
-        prev = self._fix_trace
-        return fix_available & ~((trace <= REGIME_CHANGE * prev) & (prev <= REGIME_CHANGE * trace))
+        """Rows whose fix starts a new accuracy regime (:func:`new_regime` against each row's
+        last fix)."""
+        return new_regime(fix_available, fix_covariance, self._fix_trace)
 
     def _fix_error(self, fix_available, fix_cov, dt_s, new_regime, estimate):
         """This epoch's fix-error process (motion.FixError) with the correlation ``estimate``
