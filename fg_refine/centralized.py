@@ -90,12 +90,15 @@ class _Swarm:
         self.all_factors = gtsam.NonlinearFactorGraph() if config.smoother else None
         self.all_values = gtsam.Values()  # every state's latest estimate (the smoother's start)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        speed = gtsam.noiseModel.Isotropic.Sigma(3, config.speed_sigma_mps)
-        for i in range(n):
+        self.speed = gtsam.noiseModel.Isotropic.Sigma(3, config.speed_sigma_mps)
+        #: the UAVs with states at the current step (the heard view's grow as it hears them)
+        self.present = [ego] if config.view == "heard" else list(range(n))
+        self.last_heard_s = {ego: 0.0}  # the heard view: UAV -> when its message came last
+        for i in self.present:
             graph.add(gtsam.PriorFactorPoint3(_key("p", 0, i, n), initial_position[i],
                                               gtsam.noiseModel.Gaussian.Covariance(
                                                   initial_covariance[i])))
-            graph.add(gtsam.PriorFactorPoint3(_key("v", 0, i, n), np.zeros(3), speed))
+            graph.add(gtsam.PriorFactorPoint3(_key("v", 0, i, n), np.zeros(3), self.speed))
             values.insert(_key("p", 0, i, n), initial_position[i])
             values.insert(_key("v", 0, i, n), np.zeros(3))
         self.position = np.array(initial_position, dtype=float)
@@ -124,12 +127,13 @@ class _Swarm:
         return values
 
     def _motion(self, graph, values, dt: float) -> None:
-        """The kinematic and acceleration factors into step k, and the predicted values."""
+        """The kinematic and acceleration factors into step k of every present UAV, and the
+        predicted values."""
         n, k, cfg = self.n, self.step, self.config
         kin = gtsam.noiseModel.Isotropic.Sigma(3, KINEMATIC_SIGMA_M)
         accel = _huber(gtsam.noiseModel.Isotropic.Sigma(3, cfg.accel_sigma_mps2 * dt))
         eye = np.eye(3)
-        for i in range(n):
+        for i in self.present:
             p0, p1 = _key("p", k - 1, i, n), _key("p", k, i, n)
             v0, v1 = _key("v", k - 1, i, n), _key("v", k, i, n)
             linear = gtsam.JacobianFactor(p0, -eye, v1, -dt * eye, p1, eye, np.zeros(3), kin)
@@ -147,12 +151,14 @@ class _Swarm:
         unreported = gtsam.noiseModel.Isotropic.Sigma(3, cfg.unreported_sigma_m)
         ids, ranges, sigmas = cand.ids[rows], cand.range[rows], cand.sigma[rows]
         rangers = self._rangers(ids)
-        for i in range(n):
+        present = set(self.present)
+        fixes = self._fixes_seen(fix_available, fix_position, fix_covariance, cand, rows)
+        for i in self.present:
             b = rows.start + i
             key = _key("p", k, i, n)
-            if fix_available[b]:
-                graph.add(self._fix_factor(i, fix_position[b], fix_covariance[b], unreported))
-                values.update(key, fix_position[b])
+            if i in fixes:
+                graph.add(self._fix_factor(i, *fixes[i], unreported))
+                values.update(key, fixes[i][0])
             if velocity is not None:
                 graph.add(gtsam.PriorFactorPoint3(_key("v", k, i, n), velocity[b],
                                                   gtsam.noiseModel.Gaussian.Covariance(
@@ -161,9 +167,28 @@ class _Swarm:
                 continue
             for slot in np.flatnonzero(ids[i] >= 0):
                 j = int(ids[i, slot])
+                if j not in present:
+                    continue
                 model = _huber(gtsam.noiseModel.Isotropic.Sigma(1, float(sigmas[i, slot])))
                 graph.add(gtsam.RangeFactor3(key, _key("p", k, j, n), float(ranges[i, slot]),
                                              model))
+
+    def _fixes_seen(self, fix_available, fix_position, fix_covariance, cand: Candidates,
+                    rows: slice) -> dict:
+        """UAV -> (fix, covariance) of this epoch that this graph holds: every UAV's own (the
+        heard view: the ego's, and each neighbour's raw fix in its message, its covariance NaN
+        where it reported none)."""
+        if self.config.view != "heard":
+            return {i: (fix_position[rows.start + i], fix_covariance[rows.start + i])
+                    for i in range(self.n) if fix_available[rows.start + i]}
+        row = rows.start + self.ego
+        seen = {self.ego: (fix_position[row], fix_covariance[row])} if fix_available[row] else {}
+        for slot in np.flatnonzero(cand.ids[row] >= 0):
+            j, z = int(cand.ids[row, slot]), np.asarray(cand.position[row, slot], dtype=float)
+            if j in self.present and j != self.ego and np.isfinite(z).all():
+                seen[j] = (z, np.full((3, 3), np.nan) if cand.covariance is None
+                           else np.asarray(cand.covariance[row, slot], dtype=float))
+        return seen
 
     def _fix_factor(self, i: int, z: np.ndarray, cov: np.ndarray,
                     unreported) -> gtsam.NonlinearFactor:
@@ -211,22 +236,52 @@ class _Swarm:
     def advance(self, dt: float, fix_available, fix_position, fix_covariance,
                 cand: Candidates, rows: slice, velocity, velocity_cov):
         """One epoch: its factors into the smoother; (position (n, 3), covariance (n, 3, 3)),
-        the covariance from gtsam.Marginals of the window's graph."""
+        the covariance from gtsam.Marginals of the window's graph (the heard view: the ego's
+        only, NaN for the others)."""
         self.step += 1
         self.time_s += dt
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        heard = self.config.view == "heard"
+        newcomers = self._admit(cand, rows) if heard else []
         self._motion(graph, values, dt)
+        for j in newcomers:  # states from this step on: the fix, and the prior on velocity
+            values.insert(_key("p", self.step, j, self.n), cand.position[rows.start + self.ego,
+                                                                          newcomers[j]])
+            values.insert(_key("v", self.step, j, self.n), np.zeros(3))
+            graph.add(gtsam.PriorFactorPoint3(_key("v", self.step, j, self.n), np.zeros(3),
+                                              self.speed))
+        self.present = sorted([*self.present, *newcomers])
         self._measurements(graph, values, fix_available, fix_position, fix_covariance, cand,
                            rows, velocity, velocity_cov)
         self._update(graph, values)
         marginals = gtsam.Marginals(self.lag.getFactors(), self.estimate)
         n, k = self.n, self.step
-        cov = np.empty((n, 3, 3))
-        for i in range(n):
+        cov = np.full((n, 3, 3), np.nan)
+        for i in self.present:
             self.position[i] = self.estimate.atPoint3(_key("p", k, i, n))
             self.velocity[i] = self.estimate.atPoint3(_key("v", k, i, n))
-            cov[i] = marginals.marginalCovariance(_key("p", k, i, n))
+            if not heard or i == self.ego:
+                cov[i] = marginals.marginalCovariance(_key("p", k, i, n))
         return self.position.copy(), cov
+
+    def _admit(self, cand: Candidates, rows: slice) -> dict[int, int]:
+        """The heard view's UAVs this epoch: the ego hears some (each message its sender's raw
+        fix of this epoch); one heard for the first time, or again after ``lag_s`` unheard,
+        with a fix is a newcomer; one unheard for ``lag_s`` gets no new states (the smoother
+        marginalises its old ones). Returns the newcomers, each with its message's column;
+        ``present`` keeps the others that stay."""
+        ego = self.ego
+        row = rows.start + ego
+        ids, position = cand.ids[row], np.asarray(cand.position[row], dtype=float)
+        newcomers = {}
+        for slot in np.flatnonzero(ids >= 0):
+            j = int(ids[slot])
+            self.last_heard_s[j] = self.time_s
+            if j != ego and j not in self.present and np.isfinite(position[slot]).all():
+                newcomers[j] = int(slot)
+        self.present = [i for i in self.present
+                        if i == ego or self.time_s - self.last_heard_s[i] < self.config.lag_s]
+        return newcomers
 
     def smoothed(self) -> tuple[np.ndarray, np.ndarray]:
         """(position (K, n, 3), covariance (K, n, 3, 3)) of epochs 1..K given all of them."""
@@ -293,9 +348,10 @@ class CentralizedSwarm:
              now: float | None = None, velocity=None, velocity_cov=None) -> SwarmStep:
         """One epoch of every swarm: rows with a fix add it (a NaN covariance: reported none),
         each row's candidates add their ranges to the rows they name (their reported positions
-        are not read). The result has the fields of a node's SwarmStep: every range enters
-        (selected, weight 1), no trust checks anyone (``checked`` is empty), no own-fix test
-        (the kernels down-weight a bad fix or range)."""
+        are not read, but in the ``heard`` view, where they are the neighbours' raw fixes and
+        only a UAV's own fix is its own). The result has the fields of a node's SwarmStep:
+        every range enters (selected, weight 1), no trust checks anyone (``checked`` is
+        empty), no own-fix test (the kernels down-weight a bad fix or range)."""
         dt = self._dt(now)
         fix_available = np.asarray(fix_available, dtype=bool)
         position, covariance = np.empty((self.b, 3)), np.empty((self.b, 3, 3))

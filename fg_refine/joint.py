@@ -8,7 +8,10 @@ so the default grows its covariance by a tuned 10 m/s of message age to stay con
 throws most of it away. Here a UAV broadcasts its raw fix z_j (and the covariance Sigma_j its
 receiver reports), which holds nothing of anyone else's, and each receiver estimates the
 sender's state itself, with the cross-covariances the ranges create. Nothing is counted twice,
-so nothing is aged but by the motion model.
+so nothing is aged but by the motion model. A raw fix needs no estimate, so it is sent in the
+epoch it is taken, with that epoch's ranging exchange: a message heard at t holds the sender's
+fix of t (an estimate can only be sent after the step that makes it: the default's are a step
+old).
 
 State of UAV i: blocks b = 0 (itself) and b = 1..k (slots, each holding one neighbour), each
 x_b = (p_b, v_b, e_b, o_b) in R^10: position, velocity, the error of that UAV's fixes (a
@@ -17,21 +20,21 @@ Cov(w) = (1 - rho^2) Sigma; rho = 0: white) and o_b, the constant offset of the 
 to b (UWB antenna delays; prior N(0, offset_prior_m^2), learned while the slot lives; o_0 is
 never observed). P is the joint (10 (k + 1))^2 covariance. One epoch t:
 
-1. Slots: the k best fresh links by quality q_ij keep their slot or take a free one; a slot
-   whose neighbour is no longer among them is marginalised out (its rows and columns dropped,
-   which is exact for a Gaussian). A new slot starts from the neighbour's fix alone (stamped
-   t - 1): p = z, e = 0, v = 0, o = 0 with P_pp = Sigma (1 + EPS), P_ee = Sigma, P_pe = -Sigma
-   (the constraint p + e = z with e ~ N(0, Sigma)), P_vv = sigma_v^2 I, P_oo = offset_prior_m^2,
-   and no correlation with anything: a raw fix is independent of all the node holds.
-2. Each kept slot's fix (stamped t - 1, so applied before the prediction): z = p + e + n,
-   n ~ N(0, EPS Sigma). A fix whose innovation's chi-square exceeds the gate restarts the slot
-   (step 1's start from that fix): the report contradicts everything heard before (a liar's
-   fresh lie, or a receiver that changed its error).
-3. Prediction to t: p += dt v, e *= rho, o unchanged; Q = sigma_a^2 [[dt^4/4, dt^3/2],
+1. Prediction to t: p += dt v, e *= rho, o unchanged; Q = sigma_a^2 [[dt^4/4, dt^3/2],
    [dt^3/2, dt^2]] on (p, v) and (1 - rho^2) Sigma on e, for every block; rho = exp(-dt / tau)
-   per fix stream, estimated online from the second differences of that stream's fixes
-   (fg_refine.fixerror). A reported covariance more than REGIME_CHANGE away from the stream's
-   last starts a new error (e's correlations dropped, P_ee = Sigma).
+   per fix stream, estimated online from the second differences of that stream's fixes up to
+   t - 1 (fg_refine.fixerror).
+2. Slots: the k best fresh links by quality q_ij keep their slot or take a free one; a slot
+   whose neighbour is no longer among them is marginalised out (its rows and columns dropped,
+   which is exact for a Gaussian). A new slot starts from the neighbour's fix alone: p = z,
+   e = 0, v = 0, o = 0 with P_pp = Sigma (1 + EPS), P_ee = Sigma, P_pe = -Sigma (the
+   constraint p + e = z with e ~ N(0, Sigma)), P_vv = sigma_v^2 I, P_oo = offset_prior_m^2,
+   and no correlation with anything: a raw fix is independent of all the node holds.
+3. Each kept slot's fix: z = p + e + n, n ~ N(0, EPS Sigma). A fix whose innovation's
+   chi-square exceeds the gate restarts the slot (step 2's start from that fix): the report
+   contradicts everything heard before (a liar's fresh lie, or a receiver that changed its
+   error). A reported covariance more than REGIME_CHANGE away from the stream's last starts a
+   new error (e's correlations dropped, P_ee = Sigma), here and in step 4.
 4. Own fix at t: the same update on block 0.
 5. Ranges at t: d_ib = ||p_0 - p_b|| + o_b + n, n ~ N(0, sigma_ib^2), an iterated EKF over all
    of the epoch's ranges at once (``iterations`` relinearisations of the Gauss-Newton step on
@@ -224,12 +227,6 @@ class JointSwarm:
         self._gate = chi2_quantile(1.0 - config.gate_false_alarm, 3)
         self._range_gate = float(np.sqrt(chi2_quantile(1.0 - config.gate_false_alarm, 1)))
         self._last_now: float | None = None
-        self._sent = (np.full((b, 3), np.nan), np.full((b, 3, 3), np.nan))
-
-    def broadcast(self):
-        """What each row tells its neighbours after its step: its raw fix of that step (B, 3)
-        and the covariance its receiver reported (B, 3, 3), NaN where it had none."""
-        return self._sent[0].copy(), self._sent[1].copy()
 
     def _dt(self, now) -> float:
         if now is None or self._last_now is None:
@@ -364,23 +361,27 @@ class JointSwarm:
             jumped[:, c] = bad
         return fixed, z_all, restarted, jumped
 
-    def _correlations(self, fixed, z, restarted, dt: float) -> np.ndarray:
-        """rho (B, k + 1) of every block's fix error over dt, after this epoch's fixes z
-        (B, k + 1, 3) where ``fixed`` (a stream differenced afresh where ``restarted``): each
-        stream's own estimate (fg_refine.fixerror), 0 with ``fix_correlation = "white"``."""
-        b, m = self.b, self.k + 1
+    def _correlations(self, dt: float) -> np.ndarray:
+        """rho (B, k + 1) of every block's fix error over dt, from the fixes before this epoch:
+        each stream's own estimate (fg_refine.fixerror), 0 with ``fix_correlation =
+        "white"``."""
         if self._rho is None:
-            return np.zeros((b, m))
-        self._rho.observe(fixed.reshape(-1), z.reshape(-1, 3), self.sigma.reshape(-1, 3, 3),
-                          (restarted & fixed).reshape(-1), dt)
-        return self._rho.rho(dt).reshape(b, m)
+            return np.zeros((self.b, self.k + 1))
+        return self._rho.rho(dt).reshape(self.b, self.k + 1)
+
+    def _observe(self, fixed, z, restarted, dt: float) -> None:
+        """This epoch's fixes z (B, k + 1, 3) where ``fixed`` into each stream's correlation
+        estimate (a stream differenced afresh where ``restarted``)."""
+        if self._rho is not None:
+            self._rho.observe(fixed.reshape(-1), z.reshape(-1, 3), self.sigma.reshape(-1, 3, 3),
+                              (restarted & fixed).reshape(-1), dt)
 
     def step(self, fix_available, fix_position, fix_covariance, cand: Candidates,
              now: float | None = None) -> SwarmStep:
         """One epoch for every row (the module docstring): the fix of this epoch (rows without
         one ignore their ``fix_*`` entries; a NaN covariance: reported none) and the messages
-        heard, each a neighbour's raw fix of the last epoch (:meth:`broadcast`) with the range
-        measured to it now."""
+        heard, each a neighbour's raw fix of this epoch and its reported covariance (NaN where
+        it has none) with the range measured to it now."""
         cfg, b = self.config, self.b
         fa = np.asarray(fix_available, dtype=bool)
         fpos, fcov = np.asarray(fix_position, dtype=float), np.asarray(fix_covariance, dtype=float)
@@ -395,18 +396,19 @@ class JointSwarm:
         fcov = np.where(np.isnan(fcov).any(axis=(1, 2))[:, None, None] | ~fa[:, None, None],
                         cfg.unreported_sigma_m**2 * np.eye(3), fcov)
         ids, position, cov, rng, sigma, has_fix = self._select(cand)
+        self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2,
+                                 self._correlations(dt), self.sigma)
         slot_of, opened = self._assign(ids, position, cov, has_fix)
         fixed, z, restarted, jumped = self._neighbour_fixes(slot_of, opened, position, cov,
                                                             has_fix)
         own = np.zeros(b, dtype=int)
         regime = self._new_regime(fa, own, fcov)
         restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
-        rho = self._correlations(fixed, z, restarted, dt)
-        self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2, rho, self.sigma)
         self._restart_error(regime, 0, fcov)
         self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa)
         self.sigma[fa, 0] = fcov[fa]
         self._seen[fa, 0] = True
+        self._observe(fixed, z, restarted, dt)
         prior_pos, prior_cov = self.x[:, :3].copy(), self.p[:, :3, :3].copy()
         # a neighbour whose fix just contradicted its past gives no range this epoch
         heard = (slot_of >= 0) & (ids >= 0) & ~jumped
@@ -414,9 +416,6 @@ class JointSwarm:
                                               slot_of + 1, rng, sigma, cfg.iterations,
                                               cfg.huber_k, self._range_gate)
         used = weight > 0
-        self._sent = (np.where(fa[:, None], fpos, np.nan),
-                      np.where(fa[:, None, None], np.asarray(fix_covariance, dtype=float),
-                               np.nan))
         return self._result(prior_pos, prior_cov, fa, ids, weight, used)
 
     def _result(self, prior_pos, prior_cov, fix_available, ids, weight, used) -> SwarmStep:

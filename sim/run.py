@@ -23,7 +23,7 @@ import numpy as np
 import fg_refine as fr
 
 from .bound import POSTERIOR_BOUND_MAX_UAVS, PosteriorBound
-from .epoch import Epoch, SimWorld, motion_rms_mps
+from .epoch import Epoch, SimWorld, fix_broadcast, motion_rms_mps
 from .scenario import (
     CENTRALIZED_PRESETS,
     CENTRALIZED_VIEW,
@@ -173,10 +173,13 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
     preset = scenario.refine.preset
     engine = "centralized" if preset in CENTRALIZED_PRESETS else \
         "joint" if preset == "joint" else backend
-    # a UAV's own view: n graphs, each with every state and fix but a share of the ranges
+    # a UAV's own view: n graphs, each with every state and fix but a share of the ranges (the
+    # heard view's hold the UAV and those it hears: together as many states as 1 + heard
+    # swarm graphs)
     view = CENTRALIZED_VIEW.get(scenario.refine.preset, "swarm")
     graphs, share = {"swarm": (1, 1.0), "own-ranges": (n, 1.0 / n),
-                     "neighbourhood": (n, min(1.0, (1.0 + heard) / n))}[view]
+                     "neighbourhood": (n, min(1.0, (1.0 + heard) / n)),
+                     "heard": (1.0 + heard, 1.0 / n)}[view]  # n graphs of (1 + heard) UAVs
     slower = CORRELATED_FIX_COST if engine == "centralized" and scenario.fixes.correlation_s \
         else 1.0
     if preset == "joint":
@@ -465,6 +468,11 @@ def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 
     broadcast_pos, broadcast_cov = sw.initial.copy(), sw.initial_cov.copy()
     broadcast_ind = estimator.initial_independent(broadcast_cov)
     for t in range(w.epochs):
+        if estimator.sends_fixes:  # each UAV's message is its raw fix of this epoch
+            ep = sw.epoch(t, None, None)
+            columns.write(ep, estimator.step(ep),
+                          fix_broadcast(ep.fix_pos, ep.fix_cov, ep.available)[1])
+            continue
         ep = sw.epoch(t, broadcast_pos, broadcast_cov, broadcast_ind)
         step = estimator.step(ep)
         columns.write(ep, step, broadcast_cov)
@@ -507,6 +515,8 @@ class _Estimator:
         self.joint = scenario.refine.preset == "joint"
         self.smoother = False
         self.lead_s = 0.0  # how far ahead the last broadcasts are valid (s)
+        #: the UAVs send their raw fix of each epoch (sim.epoch.fix_broadcast), not an estimate
+        self.sends_fixes = self.joint
         if self.central:
             config = scenario.refine.centralized_config(platform_accel_sigma(scenario, sw.world),
                                                         scenario.motion.init_speed_sigma_mps,
@@ -514,7 +524,8 @@ class _Estimator:
             self.nodes = fr.CentralizedSwarm(config, initial, initial_cov, id_space=sw.n,
                                              default_dt_s=scenario.world.dt_s)
             self.smoother = config.smoother
-            self.with_covariance = False
+            # the heard view's UAVs broadcast their raw fixes and the covariance reported
+            self.with_covariance = self.sends_fixes = config.view == "heard"
         elif self.joint:
             if scenario.fixes.velocity_sigma_mps > 0:
                 raise ScenarioError("fixes.velocity_sigma_mps > 0 gives velocity readings, which "
@@ -545,15 +556,14 @@ class _Estimator:
         estimates carry no message)."""
         if self.central:
             return step.position, step.covariance, None
-        if self.joint:  # its raw fixes (NaN where none)
-            return (*self.nodes.broadcast(), None)
         position, covariance, independent, self.lead_s = self.nodes.broadcast(
             self.sw.scenario.world.dt_s)
         return position, covariance, independent
 
     def step(self, ep: Epoch) -> fr.SwarmStep:
         b = self.b
-        cand = _candidates(ep, b, self.with_covariance, self.lead_s)
+        cand = _candidates(ep, b, self.with_covariance,
+                           ep.now - ep.stamp if self.sends_fixes else self.lead_s)
         vel_cov = None if ep.measured_vel is None else self.vel_cov
         if self.joint:  # velocity readings are not modelled by the joint node
             return self.nodes.step(ep.available.reshape(b), ep.fix_pos.reshape(b, 3),

@@ -42,15 +42,17 @@ OWN_FIX_ATTACKS = ("gnss-drift", "gnss-jump", "gnss-regional", "gnss-denied")
 #: Refinement presets: the published method, this toolkit's default (both per-UAV nodes), the
 #: centralized references (fg_refine.centralized: one fixed-lag smoother over the swarm, the
 #: smoother of its whole graph, or one filter per UAV over every fix and that UAV's own ranges,
-#: or those and the ranges of the UAVs it hears) and ``joint`` (fg_refine.joint: a per-UAV
-#: node that carries its neighbours as states, fed their raw fixes; an alternative).
+#: or those and the ranges of the UAVs it hears), ``joint`` (fg_refine.joint: a per-UAV
+#: node that carries its neighbours as states, fed their raw fixes; an alternative) and
+#: ``node-smoother`` (the same messages on the centre's fixed-lag smoother, one graph per UAV
+#: over itself and the UAVs it heard: the centre's view ``heard``; an alternative).
 PRESETS = ("paper", "default", "centralized", "centralized-smoother", "centralized-own-ranges",
-           "centralized-neighbourhood", "joint")
+           "centralized-neighbourhood", "joint", "node-smoother")
 #: The presets that run the centre instead of a node per UAV, and the centre's view in each
 #: (fg_refine.CentralizedConfig.view).
 CENTRALIZED_VIEW = {"centralized": "swarm", "centralized-smoother": "swarm",
                     "centralized-own-ranges": "own-ranges",
-                    "centralized-neighbourhood": "neighbourhood"}
+                    "centralized-neighbourhood": "neighbourhood", "node-smoother": "heard"}
 CENTRALIZED_PRESETS = tuple(CENTRALIZED_VIEW)
 #: The presets that run no fg_refine.NodeConfig (so no [refine] node key, no trust arm, no
 #: solver backend): the centre's and the joint node's.

@@ -492,3 +492,128 @@ def test_gap_by_epoch_is_the_rows_reduced():
     assert got["pcrlb_m"] == pytest.approx(np.sqrt(h["pcrlb_trace_m2"].mean()))
     with pytest.raises(sim.ScenarioError, match="unknown preset"):
         gap_by_epoch(base, ["best"], runs=1)
+
+
+def _heard_graph(ego_start, ego_cov, cfg, epochs):
+    """The heard view's graph of its docstring, written here: ``epochs`` is a list of
+    (ego fix, {neighbour: (its raw fix, range from the ego)}) with fix covariance I; a
+    neighbour's states start at the epoch it is first heard. Gaussian noise models (the data
+    below stay inside Huber's quadratic zone). Returns the Levenberg-Marquardt estimate of the
+    ego's last position and its marginal covariance."""
+    import gtsam
+
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    p = lambda u, k: gtsam.symbol("a", 100 * k + u)  # noqa: E731
+    v = lambda u, k: gtsam.symbol("b", 100 * k + u)  # noqa: E731
+    iso = gtsam.noiseModel.Isotropic.Sigma
+    graph.add(gtsam.PriorFactorPoint3(p(0, 0), ego_start,
+                                      gtsam.noiseModel.Gaussian.Covariance(ego_cov)))
+    graph.add(gtsam.PriorFactorPoint3(v(0, 0), np.zeros(3), iso(3, cfg.speed_sigma_mps)))
+    values.insert(p(0, 0), ego_start)
+    values.insert(v(0, 0), np.zeros(3))
+    since = {0: 0}
+    for k, (own, heard) in enumerate(epochs, start=1):
+        for u in heard:
+            if u not in since:  # first heard: states from here, the prior on velocity
+                since[u] = k
+                values.insert(p(u, k), heard[u][0])
+                values.insert(v(u, k), np.zeros(3))
+                graph.add(gtsam.PriorFactorPoint3(v(u, k), np.zeros(3),
+                                                  iso(3, cfg.speed_sigma_mps)))
+        for u, first in since.items():
+            if first == k:
+                continue
+            if not values.exists(p(u, k)):
+                values.insert(p(u, k), values.atPoint3(p(u, k - 1)))
+                values.insert(v(u, k), values.atPoint3(v(u, k - 1)))
+            kin = gtsam.JacobianFactor(p(u, k - 1), -np.eye(3), v(u, k), -np.eye(3), p(u, k),
+                                       np.eye(3), np.zeros(3), iso(3, KINEMATIC_SIGMA_M))
+            origin = gtsam.Values()
+            for key in (p(u, k - 1), v(u, k), p(u, k)):
+                origin.insert(key, np.zeros(3))
+            graph.add(gtsam.LinearContainerFactor(kin, origin))
+            graph.add(gtsam.BetweenFactorPoint3(v(u, k - 1), v(u, k), np.zeros(3),
+                                                iso(3, cfg.accel_sigma_mps2)))
+        graph.add(gtsam.PriorFactorPoint3(p(0, k), own, iso(3, 1.0)))
+        for u, (fix, rng) in heard.items():
+            graph.add(gtsam.PriorFactorPoint3(p(u, k), fix, iso(3, 1.0)))
+            graph.add(gtsam.RangeFactor3(p(0, k), p(u, k), rng, iso(1, 0.1)))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    last = p(0, len(epochs))
+    return est.atPoint3(last), gtsam.Marginals(graph, est).marginalCovariance(last)
+
+
+def test_heard_view_is_the_graph_of_the_ego_and_the_fixes_it_heard():
+    """UAV 0 hears UAV 1 from epoch 0 and UAV 2 from epoch 2 (their messages: their fixes of
+    that epoch); UAV 3 is never heard and its fixes never reach UAV 0's graph. Its estimate is
+    that graph's, solved in one batch here (a window longer than the run)."""
+    cfg = fr.CentralizedConfig(accel_sigma_mps2=0.3, lag_s=100.0, view="heard")
+    rng = np.random.default_rng(3)
+    truth = np.array([[0.0, 0, 10], [6.0, 1, 10], [2.0, 7, 11], [30.0, 30, 30]])
+    velocity = np.array([0.3, -0.2, 0.1])
+    start, cov0 = truth[0] + 0.2, 4.0 * np.eye(3)
+    centre = fr.CentralizedSwarm(cfg, truth + 0.2, np.tile(cov0, (4, 1, 1)), id_space=4)
+    epochs = []
+    for t in range(4):
+        now = truth + (t + 1) * velocity
+        fixes = now + rng.normal(size=(4, 3)) * 0.05
+        heard = [1] + ([2] if t >= 2 else [])
+        ids = np.full((4, 2), -1)
+        ids[0, :len(heard)] = heard
+        rng_m = np.zeros((4, 2))
+        rng_m[0, :len(heard)] = np.linalg.norm(now[heard] - now[0], axis=1) + 0.01
+        pos = np.zeros((4, 2, 3))
+        pos[0, :len(heard)] = fixes[heard]
+        fixes[3] += 50.0  # UAV 3's fixes are nobody's business: a wild one changes nothing
+        cand = Candidates(ids, pos, rng_m, np.full((4, 2), 0.1), np.ones((4, 2)),
+                          np.zeros((4, 2)), np.tile(np.eye(3), (4, 2, 1, 1)))
+        got = centre.step(np.ones(4, bool), fixes, np.tile(np.eye(3), (4, 1, 1)), cand,
+                          now=float(t + 1))
+        epochs.append((fixes[0], {u: (pos[0, c], rng_m[0, c]) for c, u in enumerate(heard)}))
+        want_pos, want_cov = _heard_graph(start, cov0, cfg, epochs)
+        # the centre stops at GTSAM's relative decrease of 1e-5: a tenth of a millimetre here
+        np.testing.assert_allclose(got.position[0], want_pos, atol=1e-4)
+        np.testing.assert_allclose(got.covariance[0], want_cov, atol=1e-4)
+    assert centre.swarms[0][0].present == [0, 1, 2]
+
+
+def test_heard_view_drops_a_uav_unheard_for_the_window():
+    """A neighbour unheard for lag_s gets no new states; heard again it starts afresh. A
+    message without a fix (NaN) does not admit its sender."""
+    cfg = fr.CentralizedConfig(lag_s=3.0, view="heard")
+    centre = fr.CentralizedSwarm(cfg, np.zeros((3, 3)), np.tile(np.eye(3), (3, 1, 1)),
+                                 id_space=3)
+    ego = centre.swarms[0][1]
+    for t, (who, fix) in enumerate([(0, [5.0, 0, 0]), (1, [np.nan] * 3), (-1, None),
+                                    (-1, None), (-1, None), (0, [5.0, 0, 0])]):
+        ids = np.full((3, 1), -1)
+        pos = np.zeros((3, 1, 3))
+        if who >= 0:
+            ids[1, 0] = [0, 2][who]
+            pos[1, 0] = fix
+        cand = Candidates(ids, pos, np.full((3, 1), 5.0), np.full((3, 1), 0.5),
+                          np.ones((3, 1)), np.zeros((3, 1)), np.tile(np.eye(3), (3, 1, 1, 1)))
+        centre.step(np.ones(3, bool), np.zeros((3, 3)), np.tile(np.eye(3), (3, 1, 1)), cand,
+                    now=float(t + 1))
+        assert ego.present == ([1] if t in (3, 4) else [0, 1]), t
+    assert 2 not in ego.last_heard_s or 2 not in ego.present
+
+
+def test_node_smoother_preset_sends_raw_fixes_of_the_epoch():
+    """preset node-smoother and joint: the messages a UAV hears are its neighbours' fixes of
+    this epoch (a malicious UAV's: its lie); the others' are estimates of the epoch before."""
+    sc = sim.Scenario().with_(world={"n_uavs": 8, "epochs": 2},
+                              adversary={"fraction": 0.25})
+    sw = SimWorld(sc, [4])
+    ep = sw.epoch(0, None, None)
+    m = ep.messages
+    fix = ep.fix_pos.reshape(-1, 3)[m.send]
+    lie = ep.lie_pos.reshape(-1, 3)[m.send]
+    want = np.where(m.malicious[:, None], lie, np.where(ep.available.reshape(-1)[m.send, None],
+                                                         fix, np.nan))
+    np.testing.assert_allclose(m.rep_pos, want)
+    out = sim.run(sc.with_(refine={"preset": "node-smoother"}), seed=4)
+    assert np.isfinite(out[out.honest].refined_err).all()

@@ -1,6 +1,6 @@
 """The joint node (fg_refine.joint): its prediction and fix updates held to dense textbook
 matrices written here, its range update to GTSAM's Gauss-Newton on the same graph, its slots,
-gate and broadcasts, its preset in the simulator, and its errors."""
+gate and messages, its preset in the simulator, and its errors."""
 
 import numpy as np
 import pytest
@@ -212,11 +212,10 @@ def _two_uavs(cfg=None, epochs=6, jump_at=None, range_bias=0.0):
     rng = np.random.default_rng(7)
     cov = np.eye(3) * 4.0
     node = fr.JointSwarm(cfg, truth + rng.normal(size=(2, 3)), np.stack([cov, cov]), 2)
-    sent_pos, sent_cov = node.broadcast()
     step = None
     for t in range(epochs):
         fixes = truth + rng.normal(size=(2, 3)) * 2.0
-        report = truth[1] + rng.normal(size=3) * 2.0 if t == 0 else sent_pos[1].copy()
+        report = fixes[1].copy()  # row 1's message: its raw fix of this epoch
         if jump_at is not None and t == jump_at:
             report = report + [100.0, 0.0, 0.0]
         cand = Candidates(np.array([[1], [-1]]), np.array([[report], [[0.0, 0.0, 0.0]]]),
@@ -225,7 +224,6 @@ def _two_uavs(cfg=None, epochs=6, jump_at=None, range_bias=0.0):
                           np.array([[0.5], [1.0]]), np.array([[0.6], [0.0]]),
                           np.zeros((2, 1)), np.array([[cov], [np.eye(3)]]))
         step = node.step([True, True], fixes, np.stack([cov, cov]), cand, now=float(t))
-        sent_pos, sent_cov = node.broadcast()
     return node, step
 
 
@@ -237,8 +235,6 @@ def test_a_neighbour_heard_is_a_slot_correlated_with_us_and_the_broadcast_is_the
     assert step.used[0, 0] and step.n_used[0] == 1 and step.n_used[1] == 0
     # alone, row 1 is the filter of its own fixes; with one range row 0 is more certain
     assert np.trace(step.covariance[0]) < np.trace(step.covariance[1])
-    pos, cov = node.broadcast()
-    assert np.isfinite(pos).all() and np.allclose(cov, 4.0 * np.eye(3))
 
 
 def test_a_links_constant_range_offset_is_learned():
@@ -283,20 +279,17 @@ def test_the_joint_covariance_stays_symmetric_positive_definite(seed, slots):
     truth = rng.uniform(0, 20, size=(n, 3))
     node = fr.JointSwarm(cfg, truth + rng.normal(size=(n, 3)), np.tile(np.eye(3) * 9, (n, 1, 1)),
                          n)
-    sent, _ = node.broadcast()
-    sent = truth.copy()
     for t in range(4):
+        have = rng.uniform(size=n) < 0.8
+        fixes = truth + rng.normal(size=(n, 3)) * 2
+        sent = np.where(have[:, None], fixes, np.nan)  # each message: the sender's fix now
         ids = np.array([[j for j in range(n) if j != i] for i in range(n)])
         dist = np.linalg.norm(truth[:, None] - truth[ids], axis=-1)
         cov = np.tile(np.eye(3) * 4, (n, n - 1, 1, 1))
         cand = Candidates(ids, sent[ids], dist + rng.normal(size=dist.shape) * 0.5,
                           np.full(dist.shape, 0.5), rng.uniform(size=dist.shape),
                           np.zeros(dist.shape), cov)
-        have = rng.uniform(size=n) < 0.8
-        node.step(have, truth + rng.normal(size=(n, 3)) * 2, np.tile(np.eye(3) * 4, (n, 1, 1)),
-                  cand, now=float(t))
-        sent, _ = node.broadcast()
-        sent = np.where(np.isfinite(sent), sent, np.nan)
+        node.step(have, fixes, np.tile(np.eye(3) * 4, (n, 1, 1)), cand, now=float(t))
     np.testing.assert_allclose(node.p, np.swapaxes(node.p, 1, 2), atol=1e-9)
     assert np.linalg.eigvalsh(node.p).min() > 0.0
 
