@@ -30,7 +30,7 @@ from .config import (
     TrustConfig,
 )
 from .errors import FgRefineError
-from .joint import JointSwarm
+from .joint import FixTrack, JointSwarm
 from .links import (
     PrrWindow,
     distance_quality,
@@ -58,6 +58,7 @@ __all__ = [
     "CentralizedSwarm",
     "JointConfig",
     "JointSwarm",
+    "FixTrack",
     "ConstantVelocity",
     "FgRefineError",
     "IntegrityConfig",

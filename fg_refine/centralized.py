@@ -73,6 +73,18 @@ def _lm_params() -> gtsam.LevenbergMarquardtParams:
     return params
 
 
+def _predicted(cand: Candidates, row: int, col: int) -> bool:
+    """Whether a message holds its sender's prediction (fg_refine.FixTrack: its independent part
+    given and zero), not a fix."""
+    return cand.independent is not None and bool((cand.independent[row, col] == 0.0).all())
+
+
+def _reported(cand: Candidates, row: int, col: int) -> np.ndarray:
+    """A message's reported covariance (NaN: none)."""
+    return np.full((3, 3), np.nan) if cand.covariance is None \
+        else np.asarray(cand.covariance[row, col], dtype=float)
+
+
 def _key(kind: str, step: int, uav: int, n: int) -> int:
     """The key of p (``kind='p'``) or v of ``uav`` at step k (of a swarm of n)."""
     return gtsam.symbol(kind, step * n + uav)
@@ -92,7 +104,7 @@ class _Swarm:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self.speed = gtsam.noiseModel.Isotropic.Sigma(3, config.speed_sigma_mps)
         #: the UAVs with states at the current step (the heard view's grow as it hears them)
-        self.present = [ego] if config.view == "heard" else list(range(n))
+        self.present = [ego] if config.view.startswith("heard") else list(range(n))
         self.last_heard_s = {ego: 0.0}  # the heard view: UAV -> when its message came last
         for i in self.present:
             graph.add(gtsam.PriorFactorPoint3(_key("p", 0, i, n), initial_position[i],
@@ -173,21 +185,34 @@ class _Swarm:
                 graph.add(gtsam.RangeFactor3(key, _key("p", k, j, n), float(ranges[i, slot]),
                                              model))
 
+    def _messages(self, cand: Candidates, rows: slice) -> list[tuple[int, int, int]]:
+        """The heard views' messages this epoch, as (sender, row, column) of ``cand``: each a
+        UAV's raw fix of this epoch (NaN: none) and its covariance. The ego's candidates are
+        the UAVs it hears; with ``heard-neighbourhood`` each of them relays what it heard (its
+        own candidates' row: their fixes, and its ranges to them)."""
+        row = rows.start + self.ego
+        heard = [(int(cand.ids[row, c]), row, int(c)) for c in np.flatnonzero(cand.ids[row] >= 0)]
+        if self.config.view != "heard-neighbourhood":
+            return heard
+        relayed = [(int(cand.ids[rows.start + j, c]), rows.start + j, int(c))
+                   for j, _, _ in heard for c in np.flatnonzero(cand.ids[rows.start + j] >= 0)]
+        return heard + relayed
+
     def _fixes_seen(self, fix_available, fix_position, fix_covariance, cand: Candidates,
                     rows: slice) -> dict:
         """UAV -> (fix, covariance) of this epoch that this graph holds: every UAV's own (the
-        heard view: the ego's, and each neighbour's raw fix in its message, its covariance NaN
-        where it reported none)."""
-        if self.config.view != "heard":
+        heard views: the ego's, and each message's raw fix, its covariance NaN where it
+        reported none)."""
+        if not self.config.view.startswith("heard"):
             return {i: (fix_position[rows.start + i], fix_covariance[rows.start + i])
                     for i in range(self.n) if fix_available[rows.start + i]}
         row = rows.start + self.ego
         seen = {self.ego: (fix_position[row], fix_covariance[row])} if fix_available[row] else {}
-        for slot in np.flatnonzero(cand.ids[row] >= 0):
-            j, z = int(cand.ids[row, slot]), np.asarray(cand.position[row, slot], dtype=float)
-            if j in self.present and j != self.ego and np.isfinite(z).all():
-                seen[j] = (z, np.full((3, 3), np.nan) if cand.covariance is None
-                           else np.asarray(cand.covariance[row, slot], dtype=float))
+        for j, r, c in self._messages(cand, rows):
+            z = np.asarray(cand.position[r, c], dtype=float)
+            if (j in self.present and j not in seen and j != self.ego and np.isfinite(z).all()
+                    and not _predicted(cand, r, c)):
+                seen[j] = (z, _reported(cand, r, c))
         return seen
 
     def _fix_factor(self, i: int, z: np.ndarray, cov: np.ndarray,
@@ -223,13 +248,14 @@ class _Swarm:
 
     def _rangers(self, ids: np.ndarray) -> np.ndarray:
         """(n,) whose ranges this graph holds: everyone's (the swarm's graph), the ego's
-        (``own-ranges``), or the ego's and those of the UAVs it heard this epoch
-        (``neighbourhood``); ``ids`` (n, C) the swarm's candidates."""
+        (``own-ranges``, ``heard``), or the ego's and those of the UAVs it heard this epoch
+        (``neighbourhood``, ``heard-neighbourhood``: the ones they relay); ``ids`` (n, C) the
+        swarm's candidates."""
         if self.ego is None:
             return np.ones(self.n, dtype=bool)
         rangers = np.zeros(self.n, dtype=bool)
         rangers[self.ego] = True
-        if self.config.view == "neighbourhood":
+        if self.config.view in ("neighbourhood", "heard-neighbourhood"):
             rangers[ids[self.ego][ids[self.ego] >= 0]] = True
         return rangers
 
@@ -241,15 +267,18 @@ class _Swarm:
         self.step += 1
         self.time_s += dt
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        heard = self.config.view == "heard"
-        newcomers = self._admit(cand, rows) if heard else []
+        heard = self.config.view.startswith("heard")
+        newcomers = self._admit(cand, rows) if heard else {}
         self._motion(graph, values, dt)
-        for j in newcomers:  # states from this step on: the fix, and the prior on velocity
-            values.insert(_key("p", self.step, j, self.n), cand.position[rows.start + self.ego,
-                                                                          newcomers[j]])
+        for j, (z, predicted) in newcomers.items():  # states from this step on, at z
+            key = _key("p", self.step, j, self.n)
+            values.insert(key, z)
             values.insert(_key("v", self.step, j, self.n), np.zeros(3))
             graph.add(gtsam.PriorFactorPoint3(_key("v", self.step, j, self.n), np.zeros(3),
                                               self.speed))
+            if predicted is not None:  # a sender without a fix: its prediction, once
+                graph.add(gtsam.PriorFactorPoint3(key, z, _huber(
+                    gtsam.noiseModel.Gaussian.Covariance(predicted))))
         self.present = sorted([*self.present, *newcomers])
         self._measurements(graph, values, fix_available, fix_position, fix_covariance, cand,
                            rows, velocity, velocity_cov)
@@ -271,14 +300,13 @@ class _Swarm:
         marginalises its old ones). Returns the newcomers, each with its message's column;
         ``present`` keeps the others that stay."""
         ego = self.ego
-        row = rows.start + ego
-        ids, position = cand.ids[row], np.asarray(cand.position[row], dtype=float)
         newcomers = {}
-        for slot in np.flatnonzero(ids >= 0):
-            j = int(ids[slot])
+        for j, r, c in self._messages(cand, rows):
             self.last_heard_s[j] = self.time_s
-            if j != ego and j not in self.present and np.isfinite(position[slot]).all():
-                newcomers[j] = int(slot)
+            if (j != ego and j not in self.present and j not in newcomers
+                    and np.isfinite(cand.position[r, c]).all()):
+                newcomers[j] = (np.asarray(cand.position[r, c], dtype=float),
+                                _reported(cand, r, c) if _predicted(cand, r, c) else None)
         self.present = [i for i in self.present
                         if i == ego or self.time_s - self.last_heard_s[i] < self.config.lag_s]
         return newcomers

@@ -551,7 +551,7 @@ class NodeConfig(_Validated):
 KINEMATIC_SIGMA_M = 1e-2
 
 #: What each of the centre's graphs sees (CentralizedConfig.view).
-CENTRALIZED_VIEWS = ("swarm", "own-ranges", "neighbourhood", "heard")
+CENTRALIZED_VIEWS = ("swarm", "own-ranges", "neighbourhood", "heard", "heard-neighbourhood")
 
 
 @dataclass(frozen=True)
@@ -579,8 +579,10 @@ class CentralizedConfig(_Validated):
         neighbourhood``: neighbours that also sent the ranges they measured); ``heard``, a
         decentralized node on this machinery (the ``node-smoother`` preset): one graph per
         UAV over itself and the UAVs it has heard within ``lag_s``, with its own fixes and
-        ranges and, of each neighbour, only the raw fixes it broadcast (heard one epoch late,
-        a factor on its position of the step before). Not with ``smoother``.
+        ranges and, of each neighbour, only the raw fixes in its messages (each a UAV's fix
+        of that epoch); ``heard-neighbourhood`` (``node-smoother-neighbourhood``), as
+        ``heard`` with each message also relaying what its sender heard that epoch: the fixes
+        of the UAVs it heard and its ranges to them. Not with ``smoother``.
     fix_correlation_s : tau, the time constant (s) of each axis's fix error as a first-order
         Gauss-Markov process of the reported covariance (0: white, every fix independent);
         the simulator passes its world's ``[fixes] correlation_s``, so the centre knows the

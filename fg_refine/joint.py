@@ -63,7 +63,7 @@ from .fixerror import FixCorrelation
 from .integrity import chi2_quantile
 from .node import MODE_CODES, Candidates, SwarmStep, new_regime
 
-__all__ = ["JointSwarm", "BLOCK", "EPS"]
+__all__ = ["JointSwarm", "FixTrack", "BLOCK", "EPS"]
 
 #: Entries per UAV block: position, velocity, fix error (3 each), the range offset of the link
 #: to it.
@@ -179,6 +179,55 @@ def range_update(x, p, use, blk_a, blk_b, rng, sigma, iterations: int, huber_k: 
     return xi, _psd(p - gain @ np.swapaxes(ph, 1, 2)), weight
 
 
+class FixTrack:
+    """Each of B UAVs' state filtered from its own fixes alone: one block of the model above
+    (constant velocity, white fix errors, no ranges). It holds nothing of anyone else's, so a
+    UAV without a fix can send its prediction for a neighbour to start from; sent, it is
+    marked as no new information (``Candidates.independent`` zero), so a receiver that
+    already holds the sender uses none of it.
+
+    initial_position (B, 3), initial_covariance (B, 3, 3) : the state before the first fix
+    (velocity 0 with ``speed_sigma_mps`` per axis); accel_sigma_mps2 : sigma_a.
+    """
+
+    def __init__(self, initial_position, initial_covariance, accel_sigma_mps2: float,
+                 speed_sigma_mps: float) -> None:
+        pos = np.asarray(initial_position, dtype=float)
+        cov = np.asarray(initial_covariance, dtype=float)
+        b = pos.shape[0]
+        self.accel_sigma_mps2 = v.real("accel_sigma_mps2", accel_sigma_mps2, low=0.0,
+                                       low_open=True)
+        self.x, self.p = np.zeros((b, BLOCK)), np.tile(np.eye(BLOCK), (b, 1, 1))
+        self.x[:, :3], self.p[:, :3, :3] = pos, cov
+        self.p[:, 3:6, 3:6] = v.real("speed_sigma_mps", speed_sigma_mps, low=0.0,
+                                     low_open=True) ** 2 * np.eye(3)
+        self.sigma = cov.copy()[:, None]  # the last reported fix covariance (B, 1, 3, 3)
+        self.p[:, 6:9, 6:9] = cov
+
+    def predict(self, dt: float) -> None:
+        """Carried dt seconds."""
+        self.x, self.p = predict(self.x, self.p, dt, self.accel_sigma_mps2,
+                                 np.zeros((self.x.shape[0], 1)), self.sigma)
+
+    def update(self, fix_available, fix_position, fix_covariance) -> None:
+        """This epoch's fixes (rows without one ignore their entries; covariance reported)."""
+        rows = np.asarray(fix_available, dtype=bool)
+        z = np.where(rows[:, None], np.asarray(fix_position, dtype=float), 0.0)
+        cov = np.where(rows[:, None, None], np.asarray(fix_covariance, dtype=float), np.eye(3))
+        self.p[rows, 6:9, 6:9] = cov[rows]  # white: the error of this fix is its own
+        self.x, self.p, _ = fix_update(self.x, self.p, np.zeros(rows.size, dtype=int), z, cov,
+                                       rows)
+        self.sigma[rows, 0] = cov[rows]
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.x[:, :3].copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return _psd(self.p[:, :3, :3]).copy()
+
+
 class JointSwarm:
     """B joint nodes stepped together (the module docstring).
 
@@ -284,8 +333,11 @@ class JointSwarm:
         return new_regime(rows, sigma, last)
 
     def _select(self, cand: Candidates):
-        """The k best fresh links by quality among those with a fix or a slot: (ids (B, k) -1
-        padded, position (B, k, 3), covariance (B, k, 3, 3), range, sigma (B, k), has_fix)."""
+        """The k best fresh links by quality among those with a message or a slot: (ids (B, k)
+        -1 padded, position (B, k, 3), covariance (B, k, 3, 3), range, sigma (B, k), whether
+        the message holds a position (B, k), whether that is a fix (B, k): a message whose
+        independent part is given and zero is its sender's prediction (FixTrack), only to
+        start from)."""
         cfg, b, k = self.config, self.b, self.k
         ids = np.asarray(cand.ids)
         finite = np.isfinite(np.asarray(cand.position, dtype=float)).all(axis=-1)
@@ -300,11 +352,14 @@ class JointSwarm:
             else np.asarray(cand.covariance, dtype=float)[ar, order]
         none = np.isnan(cov).any(axis=(-1, -2))
         cov = np.where(none[..., None, None], cfg.unreported_sigma_m**2 * np.eye(3), cov)
+        predicted = np.zeros_like(finite) if cand.independent is None else \
+            (np.asarray(cand.independent, dtype=float) == 0.0).all(axis=(-1, -2))
+        fresh = finite & ~predicted
         return (np.where(keep, ids[ar, order], -1), np.asarray(cand.position)[ar, order], cov,
                 np.asarray(cand.range)[ar, order], np.asarray(cand.sigma)[ar, order],
-                keep & finite[ar, order])
+                keep & finite[ar, order], keep & fresh[ar, order])
 
-    def _assign(self, ids, position, cov, has_fix):
+    def _assign(self, ids, position, cov, has_msg):
         """Step 1: slots kept, dropped and opened. Returns (the slot of each column (B, k), -1
         where none; the columns whose slot opened this epoch)."""
         match = (self.slot_id[:, :, None] == ids[:, None, :]) & (ids[:, None, :] >= 0)
@@ -312,7 +367,7 @@ class JointSwarm:
             rows = ~match[:, s].any(-1) & (self.slot_id[:, s] >= 0)
             self._marginalise(rows, s)
             self.slot_id[rows, s] = -1
-        new = (ids >= 0) & ~match.any(1) & has_fix
+        new = (ids >= 0) & ~match.any(1) & has_msg
         slot_of = np.where(match.any(1), match.argmax(1), -1)
         # the m-th new column of a row takes the row's m-th free slot
         free = self.slot_id < 0
@@ -336,7 +391,7 @@ class JointSwarm:
         b, k = self.b, self.k
         fixed, z_all = np.zeros((b, k + 1), dtype=bool), np.zeros((b, k + 1, 3))
         restarted, jumped = np.zeros((b, k + 1), dtype=bool), np.zeros((b, k), dtype=bool)
-        rows, cols = np.nonzero(opened)
+        rows, cols = np.nonzero(opened & has_fix)
         fixed[rows, slot_of[rows, cols] + 1] = True
         restarted[rows, slot_of[rows, cols] + 1] = True
         z_all[rows, slot_of[rows, cols] + 1] = position[rows, cols]
@@ -395,10 +450,10 @@ class JointSwarm:
         fpos = np.where(fa[:, None], fpos, 0.0)
         fcov = np.where(np.isnan(fcov).any(axis=(1, 2))[:, None, None] | ~fa[:, None, None],
                         cfg.unreported_sigma_m**2 * np.eye(3), fcov)
-        ids, position, cov, rng, sigma, has_fix = self._select(cand)
+        ids, position, cov, rng, sigma, has_msg, has_fix = self._select(cand)
         self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2,
                                  self._correlations(dt), self.sigma)
-        slot_of, opened = self._assign(ids, position, cov, has_fix)
+        slot_of, opened = self._assign(ids, position, cov, has_msg)
         fixed, z, restarted, jumped = self._neighbour_fixes(slot_of, opened, position, cov,
                                                             has_fix)
         own = np.zeros(b, dtype=int)

@@ -67,11 +67,15 @@ class Messages:
     rep_ind: np.ndarray | None = None
 
 
-def fix_broadcast(fix_pos: np.ndarray, fix_cov: np.ndarray, available: np.ndarray):
-    """The messages of UAVs that send their raw fix in the epoch it is taken (the joint node's,
-    fg_refine.joint): (fix (R, N, 3), reported covariance (R, N, 3, 3)), NaN where none."""
-    return (np.where(available[..., None], fix_pos, np.nan),
-            np.where(available[..., None, None], fix_cov, np.nan))
+def fix_broadcast(fix_pos, fix_cov, available, predicted_pos, predicted_cov):
+    """The messages of UAVs that send their raw fix in the epoch it is taken (the joint node's
+    and the heard views', fg_refine.joint): the fix and its reported covariance, or where a UAV
+    has none its prediction from its own fixes (fg_refine.FixTrack), with the independent part
+    (Candidates.independent) the fix's covariance, zero for a prediction (nothing new in it):
+    three arrays (R, N, 3), (R, N, 3, 3), (R, N, 3, 3)."""
+    fix = available[..., None, None]
+    return (np.where(available[..., None], fix_pos, predicted_pos),
+            np.where(fix, fix_cov, predicted_cov), np.where(fix, fix_cov, 0.0))
 
 
 @dataclass
@@ -306,15 +310,17 @@ class SimWorld:
             q[sl], arrived[sl] = self.links[r].quality(i[sl], j[sl], dist[sl], d.rng["links"])
         return q, arrived
 
-    def epoch(self, t: int, broadcast_pos: np.ndarray | None, broadcast_cov: np.ndarray | None,
-              broadcast_ind: np.ndarray | None = None) -> Epoch:
+    def epoch(self, t: int, broadcast_pos: np.ndarray, broadcast_cov: np.ndarray,
+              broadcast_ind: np.ndarray | None = None, raw_fixes: bool = False) -> Epoch:
         """Epoch t, given what every UAV broadcast at the end of epoch t - 1 (positions,
         covariances and, or None, their independent parts: (R, N, 3) and (R, N, 3, 3)); with
-        ``broadcast_pos`` None every UAV sends its raw fix of this epoch (fix_broadcast)."""
+        ``raw_fixes`` the broadcasts given are each UAV's prediction from its own fixes, and a
+        UAV with a fix this epoch sends that instead (fix_broadcast)."""
         measured_vel = self._move(t)
         fix_pos, fix_cov, available, cold = self._fixes(t)
-        if broadcast_pos is None:
-            broadcast_pos, broadcast_cov = fix_broadcast(fix_pos, fix_cov, available)
+        if raw_fixes:
+            broadcast_pos, broadcast_cov, broadcast_ind = fix_broadcast(
+                fix_pos, fix_cov, available, broadcast_pos, broadcast_cov)
         run_of, i, j, dist, sig, noisy = self._ranges(t)
         spoof_pos, spoof_cov, has_cov, bounds = self._attack(t, run_of, j, noisy)
         n_heard = np.bincount(run_of * self.n + i, minlength=self.r_count * self.n).reshape(

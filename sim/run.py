@@ -179,7 +179,9 @@ def footprint(scenario: Scenario, runs: int = 1, backend: str = "batch") -> tupl
     view = CENTRALIZED_VIEW.get(scenario.refine.preset, "swarm")
     graphs, share = {"swarm": (1, 1.0), "own-ranges": (n, 1.0 / n),
                      "neighbourhood": (n, min(1.0, (1.0 + heard) / n)),
-                     "heard": (1.0 + heard, 1.0 / n)}[view]  # n graphs of (1 + heard) UAVs
+                     "heard": (1.0 + heard, 1.0 / n),  # n graphs of (1 + heard) UAVs
+                     "heard-neighbourhood": (min(n, 1.0 + heard * (1.0 + heard)),
+                                             min(1.0, (1.0 + heard) / n))}[view]
     slower = CORRELATED_FIX_COST if engine == "centralized" and scenario.fixes.correlation_s \
         else 1.0
     if preset == "joint":
@@ -468,10 +470,16 @@ def run_many_arrays(scenario: Scenario, seeds: Sequence[int], run_offset: int = 
     broadcast_pos, broadcast_cov = sw.initial.copy(), sw.initial_cov.copy()
     broadcast_ind = estimator.initial_independent(broadcast_cov)
     for t in range(w.epochs):
-        if estimator.sends_fixes:  # each UAV's message is its raw fix of this epoch
-            ep = sw.epoch(t, None, None)
+        if estimator.sends_fixes:  # each UAV's message: its raw fix of this epoch
+            track = estimator.track
+            track.predict(w.dt_s)
+            predicted = track.position.reshape(broadcast_pos.shape), \
+                track.covariance.reshape(broadcast_cov.shape)
+            ep = sw.epoch(t, *predicted, raw_fixes=True)
             columns.write(ep, estimator.step(ep),
-                          fix_broadcast(ep.fix_pos, ep.fix_cov, ep.available)[1])
+                          fix_broadcast(ep.fix_pos, ep.fix_cov, ep.available, *predicted)[1])
+            track.update(ep.available.reshape(-1), ep.fix_pos.reshape(-1, 3),
+                         ep.fix_cov.reshape(-1, 3, 3))
             continue
         ep = sw.epoch(t, broadcast_pos, broadcast_cov, broadcast_ind)
         step = estimator.step(ep)
@@ -517,21 +525,24 @@ class _Estimator:
         self.lead_s = 0.0  # how far ahead the last broadcasts are valid (s)
         #: the UAVs send their raw fix of each epoch (sim.epoch.fix_broadcast), not an estimate
         self.sends_fixes = self.joint
+        self.track = None  # their senders' fix-only states (fg_refine.FixTrack)
+        accel = platform_accel_sigma(scenario, sw.world) \
+            if self.central or self.joint else math.nan
         if self.central:
-            config = scenario.refine.centralized_config(platform_accel_sigma(scenario, sw.world),
+            config = scenario.refine.centralized_config(accel,
                                                         scenario.motion.init_speed_sigma_mps,
                                                         scenario.fixes.correlation_s)
             self.nodes = fr.CentralizedSwarm(config, initial, initial_cov, id_space=sw.n,
                                              default_dt_s=scenario.world.dt_s)
             self.smoother = config.smoother
             # the heard view's UAVs broadcast their raw fixes and the covariance reported
-            self.with_covariance = self.sends_fixes = config.view == "heard"
+            self.with_covariance = self.sends_fixes = config.view.startswith("heard")
         elif self.joint:
             if scenario.fixes.velocity_sigma_mps > 0:
                 raise ScenarioError("fixes.velocity_sigma_mps > 0 gives velocity readings, which "
                                     "preset 'joint' does not use; set it to 0 or use another "
                                     "preset")
-            config = scenario.refine.joint_config(platform_accel_sigma(scenario, sw.world),
+            config = scenario.refine.joint_config(accel,
                                                   scenario.motion.init_speed_sigma_mps,
                                                   scenario.links)
             self.nodes = fr.JointSwarm(config, initial, initial_cov, id_space=sw.n,
@@ -542,6 +553,9 @@ class _Estimator:
             self.nodes = fr.SwarmNodes(config, initial, initial_cov, id_space=sw.n,
                                        engine=backend)
             self.with_covariance = config.reads_reported_covariance
+        if self.sends_fixes:
+            self.track = fr.FixTrack(initial, initial_cov, accel,
+                                     scenario.motion.init_speed_sigma_mps)
 
     def initial_independent(self, initial_cov: np.ndarray) -> np.ndarray | None:
         """The independent part of the states broadcast before epoch 0 (R, N, 3, 3): all of

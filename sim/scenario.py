@@ -45,14 +45,16 @@ OWN_FIX_ATTACKS = ("gnss-drift", "gnss-jump", "gnss-regional", "gnss-denied")
 #: or those and the ranges of the UAVs it hears), ``joint`` (fg_refine.joint: a per-UAV
 #: node that carries its neighbours as states, fed their raw fixes; an alternative) and
 #: ``node-smoother`` (the same messages on the centre's fixed-lag smoother, one graph per UAV
-#: over itself and the UAVs it heard: the centre's view ``heard``; an alternative).
+#: over itself and the UAVs it heard: the centre's view ``heard``; an alternative; and
+#: ``node-smoother-neighbourhood``, whose messages also relay what their senders heard).
 PRESETS = ("paper", "default", "centralized", "centralized-smoother", "centralized-own-ranges",
-           "centralized-neighbourhood", "joint", "node-smoother")
+           "centralized-neighbourhood", "joint", "node-smoother", "node-smoother-neighbourhood")
 #: The presets that run the centre instead of a node per UAV, and the centre's view in each
 #: (fg_refine.CentralizedConfig.view).
 CENTRALIZED_VIEW = {"centralized": "swarm", "centralized-smoother": "swarm",
                     "centralized-own-ranges": "own-ranges",
-                    "centralized-neighbourhood": "neighbourhood", "node-smoother": "heard"}
+                    "centralized-neighbourhood": "neighbourhood", "node-smoother": "heard",
+                    "node-smoother-neighbourhood": "heard-neighbourhood"}
 CENTRALIZED_PRESETS = tuple(CENTRALIZED_VIEW)
 #: The presets that run no fg_refine.NodeConfig (so no [refine] node key, no trust arm, no
 #: solver backend): the centre's and the joint node's.

@@ -602,18 +602,33 @@ def test_heard_view_drops_a_uav_unheard_for_the_window():
     assert 2 not in ego.last_heard_s or 2 not in ego.present
 
 
-def test_node_smoother_preset_sends_raw_fixes_of_the_epoch():
-    """preset node-smoother and joint: the messages a UAV hears are its neighbours' fixes of
-    this epoch (a malicious UAV's: its lie); the others' are estimates of the epoch before."""
+def test_raw_fix_messages_are_the_fix_of_the_epoch_or_a_marked_prediction():
+    """With raw_fixes (presets joint and node-smoother*) a UAV's message is its fix of this
+    epoch with the covariance it reports, independent part that covariance; without a fix its
+    prediction (independent part zero); a malicious UAV's, its lie."""
     sc = sim.Scenario().with_(world={"n_uavs": 8, "epochs": 2},
+                              fixes={"cold_epochs": 0, "loss_probability": 0.5},
                               adversary={"fraction": 0.25})
     sw = SimWorld(sc, [4])
-    ep = sw.epoch(0, None, None)
+    predicted_pos = np.full((1, 8, 3), 123.0)
+    predicted_cov = np.tile(7.0 * np.eye(3), (1, 8, 1, 1))
+    ep = sw.epoch(0, predicted_pos, predicted_cov, raw_fixes=True)
     m = ep.messages
+    has = ep.available.reshape(-1)[m.send]
+    assert has.any() and (~has & ~m.malicious).any()
     fix = ep.fix_pos.reshape(-1, 3)[m.send]
     lie = ep.lie_pos.reshape(-1, 3)[m.send]
-    want = np.where(m.malicious[:, None], lie, np.where(ep.available.reshape(-1)[m.send, None],
-                                                         fix, np.nan))
+    want = np.where(m.malicious[:, None], lie, np.where(has[:, None], fix, 123.0))
     np.testing.assert_allclose(m.rep_pos, want)
-    out = sim.run(sc.with_(refine={"preset": "node-smoother"}), seed=4)
-    assert np.isfinite(out[out.honest].refined_err).all()
+    honest = ~m.malicious
+    np.testing.assert_allclose(m.rep_ind[honest & ~has], 0.0)
+    np.testing.assert_allclose(m.rep_ind[honest & has], m.rep_cov[honest & has])
+    assert (m.rep_cov[honest & ~has] == 7.0 * np.eye(3)).all()
+
+
+def test_node_smoother_presets_run():
+    """Both heard views run in the simulator, with their raw-fix messages."""
+    for preset in ("node-smoother", "node-smoother-neighbourhood"):
+        sc = sim.Scenario().with_(world={"n_uavs": 6, "epochs": 4}, refine={"preset": preset})
+        out = sim.run(sc, seed=4)
+        assert np.isfinite(out[out.honest].refined_err).all(), preset

@@ -204,6 +204,34 @@ def test_alone_with_white_fixes_it_is_the_constant_velocity_kalman_filter():
     np.testing.assert_allclose(step.covariance[0], want_p, atol=1e-9)
 
 
+def test_fix_track_is_the_constant_velocity_kalman_filter_of_its_own_fixes():
+    """fg_refine.FixTrack, what a UAV without a fix sends: the same textbook filter, a fix
+    missing now and then (prediction only)."""
+    rng = np.random.default_rng(5)
+    cov0, fix_cov = np.diag([1.0, 1.0, 2.25]), np.diag([2.0, 3.0, 5.0])
+    track = fr.FixTrack(np.zeros((1, 3)), cov0[None], 0.4, 1.2)
+    fixes, have = [], []
+    for t in range(6):
+        z, on = rng.normal(size=3), t != 3
+        track.predict(1.0)
+        track.update([on], z[None], fix_cov[None])
+        fixes.append(z)
+        have.append(on)
+    # the textbook filter, with the missing fix as a prediction-only step
+    f = np.block([[np.eye(3), np.eye(3)], [np.zeros((3, 3)), np.eye(3)]])
+    q = 0.4**2 * np.block([[np.eye(3) / 4, np.eye(3) / 2], [np.eye(3) / 2, np.eye(3)]])
+    x, p = np.zeros(6), np.zeros((6, 6))
+    p[:3, :3], p[3:, 3:] = cov0, 1.2**2 * np.eye(3)
+    h = np.hstack([np.eye(3), np.zeros((3, 3))])
+    for z, on in zip(fixes, have, strict=True):
+        x, p = f @ x, f @ p @ f.T + q
+        if on:
+            k = p @ h.T @ np.linalg.inv(h @ p @ h.T + (1 + EPS) * fix_cov)
+            x, p = x + k @ (z - h @ x), (np.eye(6) - k @ h) @ p
+    np.testing.assert_allclose(track.position[0], x[:3], atol=1e-9)
+    np.testing.assert_allclose(track.covariance[0], p[:3, :3], atol=1e-9)
+
+
 def _two_uavs(cfg=None, epochs=6, jump_at=None, range_bias=0.0):
     """Row 0 hears row 1 (id 1) of the same swarm each epoch; row 1 hears nobody. Returns the
     nodes and the last step."""
