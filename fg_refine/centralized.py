@@ -171,7 +171,7 @@ class _Swarm:
             if i in fixes:
                 graph.add(self._fix_factor(i, *fixes[i], unreported))
                 values.update(key, fixes[i][0])
-            if velocity is not None:
+            if velocity is not None and (not cfg.view.startswith("heard") or i == self.ego):
                 graph.add(gtsam.PriorFactorPoint3(_key("v", k, i, n), velocity[b],
                                                   gtsam.noiseModel.Gaussian.Covariance(
                                                       velocity_cov[b])))

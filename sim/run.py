@@ -511,7 +511,8 @@ class _Estimator:
     """What refines the swarm each epoch: one fg_refine.SwarmNodes row per UAV of every run (the
     node presets; ``backend`` its solver engine), or fg_refine.CentralizedSwarm (the centralized
     presets: one fixed-lag smoother per run over all its UAVs, fed every fix, the malicious
-    UAVs' claimed fixes among them, and every range an honest UAV measured)."""
+    UAVs' claimed fixes among them, and every range an honest UAV measured; the heard views,
+    one per UAV over what it heard), or fg_refine.JointSwarm (preset joint)."""
 
     def __init__(self, scenario: Scenario, sw: SimWorld, backend: str) -> None:
         self.sw, self.b = sw, sw.r_count * sw.n
@@ -567,7 +568,9 @@ class _Estimator:
     def broadcast(self, step: fr.SwarmStep):
         """What the UAVs broadcast at the end of the epoch: (position, covariance, independent
         part or None), flat over runs x UAVs (fg_refine.SwarmNodes.broadcast; the centre's
-        estimates carry no message)."""
+        estimates carry no message). Not called where ``sends_fixes``: those UAVs send their
+        raw fix of each epoch (sim.epoch.fix_broadcast, with ``track``'s prediction where
+        they have none)."""
         if self.central:
             return step.position, step.covariance, None
         position, covariance, independent, self.lead_s = self.nodes.broadcast(

@@ -602,6 +602,32 @@ def test_heard_view_drops_a_uav_unheard_for_the_window():
     assert 2 not in ego.last_heard_s or 2 not in ego.present
 
 
+def test_heard_neighbourhood_adds_what_the_neighbours_relay():
+    """UAV 0 hears UAV 1, which hears UAV 2: with relays UAV 2 is in UAV 0's graph (its fix
+    from UAV 1's message, UAV 1's range to it), so UAV 2's fix moves UAV 0's estimate; in the
+    plain heard view it does not."""
+    def run(view, shift):
+        cfg = fr.CentralizedConfig(accel_sigma_mps2=0.3, view=view)
+        truth = np.array([[0.0, 0, 10], [6.0, 0, 10], [6.0, 6, 10]])
+        centre = fr.CentralizedSwarm(cfg, truth, np.tile(4.0 * np.eye(3), (3, 1, 1)), 3)
+        fixes = truth + [[0.3, -0.2, 0.1], [-0.4, 0.5, 0.2], [shift, 0.0, 0.0]]
+        ids = np.array([[1], [2], [-1]])
+        rng = np.array([[6.0], [6.0], [0.0]])
+        cand = Candidates(ids, fixes[ids[:, 0]][:, None], rng, np.full((3, 1), 0.1),
+                          np.ones((3, 1)), np.zeros((3, 1)), np.tile(np.eye(3), (3, 1, 1, 1)))
+        out = None
+        for t in range(3):
+            out = centre.step(np.ones(3, bool), fixes, np.tile(np.eye(3), (3, 1, 1)), cand,
+                              now=float(t + 1))
+        return out.position[0], centre.swarms[0][0].present
+
+    for view, moves, present in (("heard", False, [0, 1]),
+                                 ("heard-neighbourhood", True, [0, 1, 2])):
+        (a, got), (b, _) = run(view, 0.0), run(view, 3.0)
+        assert got == present, view
+        assert (np.linalg.norm(a - b) > 1e-3) == moves, view
+
+
 def test_raw_fix_messages_are_the_fix_of_the_epoch_or_a_marked_prediction():
     """With raw_fixes (presets joint and node-smoother*) a UAV's message is its fix of this
     epoch with the covariance it reports, independent part that covariance; without a fix its
