@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -129,9 +130,12 @@ from pathlib import Path
 import analysis as an, sim
 from analysis.experiments import RunOptions
 
+def started(pid):  # field 22 of /proc/PID/stat: when the process began (clock ticks)
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+
 def stop(done_runs, total_runs):  # a chunk is done: the pool's worker is up; die abruptly
     pool = options.runner._pool
-    Path(sys.argv[1]).write_text(" ".join(str(p) for p in pool._processes))
+    Path(sys.argv[1]).write_text(" ".join(f"{p}:{started(p)}" for p in pool._processes))
     os.kill(os.getpid(), signal.SIGKILL)
 
 with an.executors.Runner("process", 2) as runner:
@@ -147,13 +151,22 @@ def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
     # the pipes close only when every process holding them is gone: orphans would hang here
     proc.communicate(timeout=120)
     assert proc.returncode == -signal.SIGKILL
-    pids = [int(p) for p in pids_file.read_text().split()]
-    assert pids
-    for pid in pids:  # gone, or a zombie waiting for whoever adopted it to reap it
-        status = Path(f"/proc/{pid}/status")
-        if status.exists():
-            state = next(x for x in status.read_text().splitlines() if x.startswith("State:"))
-            assert "Z" in state.split()[1], state
+    workers = [p.split(":") for p in pids_file.read_text().split()]
+    assert workers
+
+    def alive(pid, began):  # not gone, not a zombie, and not another process given the pid
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except FileNotFoundError:
+            return False
+        return fields[19] == began and fields[0] != "Z"
+
+    # a worker ends on its watch thread's next look (analysis.chunks.watch_parent); on a
+    # loaded machine it can still be exiting when its pipes have closed
+    deadline = time.monotonic() + 30.0
+    while any(alive(*w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [w for w in workers if alive(*w)]
 
 
 def test_executor_errors():
