@@ -73,18 +73,6 @@ def _lm_params() -> gtsam.LevenbergMarquardtParams:
     return params
 
 
-def _predicted(cand: Candidates, row: int, col: int) -> bool:
-    """Whether a message holds its sender's prediction (fg_refine.FixTrack: its independent part
-    given and zero), not a fix."""
-    return cand.independent is not None and bool((cand.independent[row, col] == 0.0).all())
-
-
-def _reported(cand: Candidates, row: int, col: int) -> np.ndarray:
-    """A message's reported covariance (NaN: none)."""
-    return np.full((3, 3), np.nan) if cand.covariance is None \
-        else np.asarray(cand.covariance[row, col], dtype=float)
-
-
 def _key(kind: str, step: int, uav: int, n: int) -> int:
     """The key of p (``kind='p'``) or v of ``uav`` at step k (of a swarm of n)."""
     return gtsam.symbol(kind, step * n + uav)
@@ -155,7 +143,8 @@ class _Swarm:
             values.insert(v1, self.velocity[i])
 
     def _measurements(self, graph, values, fix_available, fix_position, fix_covariance,
-                      cand: Candidates, rows: slice, velocity, velocity_cov) -> None:
+                      cand: Candidates, rows: slice, velocity, velocity_cov,
+                      messages=()) -> None:
         """The fixes, ranges and velocity readings of this epoch (in one UAV's own view only the
         ranges its ``view`` names: :meth:`_rangers`); a fix is also the initial value of its
         UAV's position."""
@@ -164,7 +153,7 @@ class _Swarm:
         ids, ranges, sigmas = cand.ids[rows], cand.range[rows], cand.sigma[rows]
         rangers = self._rangers(ids)
         present = set(self.present)
-        fixes = self._fixes_seen(fix_available, fix_position, fix_covariance, cand, rows)
+        fixes = self._fixes_seen(fix_available, fix_position, fix_covariance, rows, messages)
         for i in self.present:
             b = rows.start + i
             key = _key("p", k, i, n)
@@ -185,21 +174,27 @@ class _Swarm:
                 graph.add(gtsam.RangeFactor3(key, _key("p", k, j, n), float(ranges[i, slot]),
                                              model))
 
-    def _messages(self, cand: Candidates, rows: slice) -> list[tuple[int, int, int]]:
-        """The heard views' messages this epoch, as (sender, row, column) of ``cand``: each a
-        UAV's raw fix of this epoch (NaN: none) and its covariance. The ego's candidates are
-        the UAVs it hears; with ``heard-neighbourhood`` each of them relays what it heard (its
-        own candidates' row: their fixes, and its ranges to them)."""
+    def _messages(self, cand: Candidates, rows: slice) -> list[tuple]:
+        """The heard views' messages this epoch, as (sender, position, reported covariance
+        (NaN: none), whether it is the sender's prediction rather than a fix): each a UAV's
+        raw fix of this epoch (NaN: none). The ego's candidates are the UAVs it hears; with
+        ``heard-neighbourhood`` each of them relays what it heard (its own candidates' row:
+        their fixes, and its ranges to them)."""
         row = rows.start + self.ego
-        heard = [(int(cand.ids[row, c]), row, int(c)) for c in np.flatnonzero(cand.ids[row] >= 0)]
-        if self.config.view != "heard-neighbourhood":
-            return heard
-        relayed = [(int(cand.ids[rows.start + j, c]), rows.start + j, int(c))
-                   for j, _, _ in heard for c in np.flatnonzero(cand.ids[rows.start + j] >= 0)]
-        return heard + relayed
+        senders = [row]
+        if self.config.view == "heard-neighbourhood":
+            senders += [rows.start + int(j) for j in cand.ids[row] if j >= 0]
+        out = []
+        for r in senders:
+            predicted = cand.predicted(r)
+            for c in np.flatnonzero(cand.ids[r] >= 0):
+                cov = np.full((3, 3), np.nan) if cand.covariance is None else cand.covariance[r, c]
+                out.append((int(cand.ids[r, c]), np.asarray(cand.position[r, c], dtype=float),
+                            np.asarray(cov, dtype=float), bool(predicted[c])))
+        return out
 
-    def _fixes_seen(self, fix_available, fix_position, fix_covariance, cand: Candidates,
-                    rows: slice) -> dict:
+    def _fixes_seen(self, fix_available, fix_position, fix_covariance, rows: slice,
+                    messages) -> dict:
         """UAV -> (fix, covariance) of this epoch that this graph holds: every UAV's own (the
         heard views: the ego's, and each message's raw fix, its covariance NaN where it
         reported none)."""
@@ -208,11 +203,10 @@ class _Swarm:
                     for i in range(self.n) if fix_available[rows.start + i]}
         row = rows.start + self.ego
         seen = {self.ego: (fix_position[row], fix_covariance[row])} if fix_available[row] else {}
-        for j, r, c in self._messages(cand, rows):
-            z = np.asarray(cand.position[r, c], dtype=float)
+        for j, z, cov, predicted in messages:
             if (j in self.present and j not in seen and j != self.ego and np.isfinite(z).all()
-                    and not _predicted(cand, r, c)):
-                seen[j] = (z, _reported(cand, r, c))
+                    and not predicted):
+                seen[j] = (z, cov)
         return seen
 
     def _fix_factor(self, i: int, z: np.ndarray, cov: np.ndarray,
@@ -268,7 +262,8 @@ class _Swarm:
         self.time_s += dt
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         heard = self.config.view.startswith("heard")
-        newcomers = self._admit(cand, rows) if heard else {}
+        messages = self._messages(cand, rows) if heard else []
+        newcomers = self._admit(messages) if heard else {}
         self._motion(graph, values, dt)
         for j, (z, predicted) in newcomers.items():  # states from this step on, at z
             key = _key("p", self.step, j, self.n)
@@ -281,7 +276,7 @@ class _Swarm:
                     gtsam.noiseModel.Gaussian.Covariance(predicted))))
         self.present = sorted([*self.present, *newcomers])
         self._measurements(graph, values, fix_available, fix_position, fix_covariance, cand,
-                           rows, velocity, velocity_cov)
+                           rows, velocity, velocity_cov, messages)
         self._update(graph, values)
         marginals = gtsam.Marginals(self.lag.getFactors(), self.estimate)
         n, k = self.n, self.step
@@ -293,20 +288,19 @@ class _Swarm:
                 cov[i] = marginals.marginalCovariance(_key("p", k, i, n))
         return self.position.copy(), cov
 
-    def _admit(self, cand: Candidates, rows: slice) -> dict[int, int]:
-        """The heard view's UAVs this epoch: the ego hears some (each message its sender's raw
-        fix of this epoch); one heard for the first time, or again after ``lag_s`` unheard,
-        with a fix is a newcomer; one unheard for ``lag_s`` gets no new states (the smoother
-        marginalises its old ones). Returns the newcomers, each with its message's column;
-        ``present`` keeps the others that stay."""
+    def _admit(self, messages) -> dict[int, tuple]:
+        """The heard views' UAVs this epoch, from its ``messages`` (:meth:`_messages`): one heard
+        for the first time, or again after ``lag_s`` unheard, with a position is a newcomer;
+        one unheard for ``lag_s`` gets no new states (the smoother marginalises its old ones).
+        Returns the newcomers, each with its message's position and, for a prediction, its
+        covariance (a prior once; None for a fix, which its fix factor carries); ``present``
+        keeps the others that stay."""
         ego = self.ego
         newcomers = {}
-        for j, r, c in self._messages(cand, rows):
+        for j, z, cov, predicted in messages:
             self.last_heard_s[j] = self.time_s
-            if (j != ego and j not in self.present and j not in newcomers
-                    and np.isfinite(cand.position[r, c]).all()):
-                newcomers[j] = (np.asarray(cand.position[r, c], dtype=float),
-                                _reported(cand, r, c) if _predicted(cand, r, c) else None)
+            if j != ego and j not in self.present and j not in newcomers and np.isfinite(z).all():
+                newcomers[j] = (z, cov if predicted else None)
         self.present = [i for i in self.present
                         if i == ego or self.time_s - self.last_heard_s[i] < self.config.lag_s]
         return newcomers

@@ -61,7 +61,7 @@ from .config import JointConfig
 from .errors import FgRefineError
 from .fixerror import FixCorrelation
 from .integrity import chi2_quantile
-from .node import MODE_CODES, Candidates, SwarmStep, new_regime
+from .node import MODE_CODES, Candidates, StepClock, SwarmStep, new_regime
 
 __all__ = ["JointSwarm", "FixTrack", "BLOCK", "EPS"]
 
@@ -76,6 +76,14 @@ EPS = 1e-4
 
 def _psd(p: np.ndarray) -> np.ndarray:
     return 0.5 * (p + np.swapaxes(p, -1, -2))
+
+
+def _start(x, p, position, covariance, speed_sigma_mps: float) -> None:
+    """Block 0 of x (B, D) and P (B, D, D) set to a UAV's start: its position and covariance,
+    velocity 0 with sigma_v per axis, the error of its first fix to come (P_ee = covariance)."""
+    x[:, :3], p[:, :3, :3] = position, covariance
+    p[:, 3:6, 3:6] = speed_sigma_mps**2 * np.eye(3)
+    p[:, 6:9, 6:9] = covariance
 
 
 def _cv_noise(sigma_a: float, dt: float) -> np.ndarray:
@@ -198,16 +206,14 @@ class FixTrack:
         self.accel_sigma_mps2 = v.real("accel_sigma_mps2", accel_sigma_mps2, low=0.0,
                                        low_open=True)
         self.x, self.p = np.zeros((b, BLOCK)), np.tile(np.eye(BLOCK), (b, 1, 1))
-        self.x[:, :3], self.p[:, :3, :3] = pos, cov
-        self.p[:, 3:6, 3:6] = v.real("speed_sigma_mps", speed_sigma_mps, low=0.0,
-                                     low_open=True) ** 2 * np.eye(3)
-        self.sigma = cov.copy()[:, None]  # the last reported fix covariance (B, 1, 3, 3)
-        self.p[:, 6:9, 6:9] = cov
+        _start(self.x, self.p, pos, cov,
+               v.real("speed_sigma_mps", speed_sigma_mps, low=0.0, low_open=True))
 
     def predict(self, dt: float) -> None:
-        """Carried dt seconds."""
-        self.x, self.p = predict(self.x, self.p, dt, self.accel_sigma_mps2,
-                                 np.zeros((self.x.shape[0], 1)), self.sigma)
+        """Carried dt seconds (the white fix error's covariance is set by the next fix)."""
+        b = self.x.shape[0]
+        self.x, self.p = predict(self.x, self.p, dt, self.accel_sigma_mps2, np.zeros((b, 1)),
+                                 np.broadcast_to(np.eye(3), (b, 1, 3, 3)))
 
     def update(self, fix_available, fix_position, fix_covariance) -> None:
         """This epoch's fixes (rows without one ignore their entries; covariance reported)."""
@@ -217,7 +223,6 @@ class FixTrack:
         self.p[rows, 6:9, 6:9] = cov[rows]  # white: the error of this fix is its own
         self.x, self.p, _ = fix_update(self.x, self.p, np.zeros(rows.size, dtype=int), z, cov,
                                        rows)
-        self.sigma[rows, 0] = cov[rows]
 
     @property
     def position(self) -> np.ndarray:
@@ -261,10 +266,7 @@ class JointSwarm:
         self.b, self.k, self.d = b, k, BLOCK * (k + 1)
         self.x = np.zeros((b, self.d))
         self.p = np.tile(np.eye(self.d), (b, 1, 1))
-        self.x[:, :3] = pos
-        self.p[:, :3, :3] = cov
-        self.p[:, 3:6, 3:6] = config.speed_sigma_mps**2 * np.eye(3)
-        self.p[:, 6:9, 6:9] = cov  # the first fix starts the own error afresh
+        _start(self.x, self.p, pos, cov, config.speed_sigma_mps)
         self.slot_id = np.full((b, k), -1, dtype=np.int64)
         #: each block's last reported fix covariance, and whether it has had a fix since its
         #: block (re)started
@@ -275,19 +277,7 @@ class JointSwarm:
         self._rho = None if white else FixCorrelation(b * (k + 1), config.accel_sigma_mps2)
         self._gate = chi2_quantile(1.0 - config.gate_false_alarm, 3)
         self._range_gate = float(np.sqrt(chi2_quantile(1.0 - config.gate_false_alarm, 1)))
-        self._last_now: float | None = None
-
-    def _dt(self, now) -> float:
-        if now is None or self._last_now is None:
-            dt = self.default_dt_s
-        else:
-            dt = float(now) - self._last_now
-            if dt < 0.0:
-                raise FgRefineError(f"now = {now!r} s is before the previous step's "
-                                    f"{self._last_now!r} s; time must not run backwards")
-        if now is not None:
-            self._last_now = float(now)
-        return dt
+        self._clock = StepClock()
 
     def _marginalise(self, rows, slot: int) -> None:
         """Slot ``slot`` of ``rows`` (B,) dropped: its rows and columns of P cleared."""
@@ -352,9 +342,7 @@ class JointSwarm:
             else np.asarray(cand.covariance, dtype=float)[ar, order]
         none = np.isnan(cov).any(axis=(-1, -2))
         cov = np.where(none[..., None, None], cfg.unreported_sigma_m**2 * np.eye(3), cov)
-        predicted = np.zeros_like(finite) if cand.independent is None else \
-            (np.asarray(cand.independent, dtype=float) == 0.0).all(axis=(-1, -2))
-        fresh = finite & ~predicted
+        fresh = finite & ~cand.predicted()
         return (np.where(keep, ids[ar, order], -1), np.asarray(cand.position)[ar, order], cov,
                 np.asarray(cand.range)[ar, order], np.asarray(cand.sigma)[ar, order],
                 keep & finite[ar, order], keep & fresh[ar, order])
@@ -446,7 +434,8 @@ class JointSwarm:
             raise FgRefineError(f"step needs fix_available (B,), fix_position (B, 3), "
                                 f"fix_covariance (B, 3, 3) and candidates of B rows, B = {b}; "
                                 f"got {fa.shape}, {fpos.shape}, {fcov.shape} and {ids.shape}")
-        dt = self._dt(now)
+        dt = self._clock.tick(now)
+        dt = self.default_dt_s if dt is None else dt
         fpos = np.where(fa[:, None], fpos, 0.0)
         fcov = np.where(np.isnan(fcov).any(axis=(1, 2))[:, None, None] | ~fa[:, None, None],
                         cfg.unreported_sigma_m**2 * np.eye(3), fcov)

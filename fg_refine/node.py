@@ -104,6 +104,33 @@ class Candidates:
     tie: NDArray[np.int64] | None = None
     independent: NDArray[np.float64] | None = None
 
+    def predicted(self, row: int | None = None) -> NDArray[np.bool_]:
+        """Which messages hold their sender's prediction from its own fixes, not a fix
+        (fg_refine.FixTrack): an independent part given and zero. (B, C), or (C,) of ``row``."""
+        if self.independent is None:
+            return np.zeros(self.ids.shape if row is None else self.ids.shape[1:], dtype=bool)
+        ind = self.independent if row is None else self.independent[row]
+        return (np.asarray(ind, dtype=float) == 0.0).all(axis=(-1, -2))
+
+
+class StepClock:
+    """Seconds between a node's steps, from the ``now`` each step is given: ``tick(now)`` is
+    None when this or the last ``now`` is unknown; time may not run backwards."""
+
+    def __init__(self) -> None:
+        self.last_s: float | None = None
+
+    def tick(self, now: float | None) -> float | None:
+        if now is not None:
+            now = v.time_s("now", now)
+            if self.last_s is not None and now < self.last_s:
+                raise FgRefineError(f"now = {now!r} s is before the previous step's "
+                                    f"{self.last_s!r} s; time must not run backwards")
+        dt = now - self.last_s if (now is not None and self.last_s is not None) else None
+        if now is not None:
+            self.last_s = now
+        return dt
+
 
 @dataclass
 class SwarmStep:
@@ -199,7 +226,7 @@ class SwarmNodes:
         self.has_state = np.isfinite(self.position).all(axis=1)
         self.id_space = int(id_space)
         self.tracker = tracker if tracker is not None else TrustTracker(config.trust)
-        self._last_now: float | None = None
+        self._clock = StepClock()
         ic, model = config.integrity, config.motion
         #: the fix's error estimated as a Gauss-Markov state (fg_refine.fixerror), or None
         self.fix_correlation = None
@@ -223,19 +250,6 @@ class SwarmNodes:
         self.integrity = None if not ic.enabled else FixIntegrity(
             b, ic.window_epochs, config.max_neighbours, ic.false_alarm,
             ic.huber_k)
-
-    def _dt(self, now: float | None) -> float | None:
-        """Seconds since the previous step (None when either is unknown); time may not run
-        backwards."""
-        if now is not None:
-            now = v.time_s("now", now)
-            if self._last_now is not None and now < self._last_now:
-                raise FgRefineError(f"now = {now!r} s is before the previous step's "
-                                    f"{self._last_now!r} s; time must not run backwards")
-        dt = now - self._last_now if (now is not None and self._last_now is not None) else None
-        if now is not None:
-            self._last_now = now
-        return dt
 
     def _inflated(self, fix_available, fix_covariance, fix_low_confidence):
         """Algorithm 2's first step: the mode codes (B,) and the fix covariances after the
@@ -549,7 +563,7 @@ class SwarmNodes:
         ``fix_*`` entries."""
         cfg = self.config
         fix_available = np.asarray(fix_available, dtype=bool)
-        dt = self._dt(now)
+        dt = self._clock.tick(now)
         sel = self._select(cand, now)
         new_regime = self._new_regime(fix_available, fix_covariance)
         bias_accel = None

@@ -163,8 +163,9 @@ def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
 
     # a worker ends on its watch thread's next look (analysis.chunks.watch_parent); on a
     # loaded machine it can still be exiting when its pipes have closed
-    deadline = time.monotonic() + 30.0
-    while any(alive(*w) for w in workers) and time.monotonic() < deadline:
+    for _ in range(300):  # at most about 30 s
+        if not any(alive(*w) for w in workers):
+            break
         time.sleep(0.1)
     assert not [w for w in workers if alive(*w)]
 
