@@ -643,6 +643,12 @@ class JointConfig(_Validated):
     fix_correlation : ``estimated`` (each fix stream's rho^ online, fg_refine.fixerror: the
         own receiver's and, separately, each neighbour's as heard) or ``white`` (every fix
         independent, the published world's model; the tests' linear reference).
+    trust : False (preset ``joint``): the gates and Huber weights are the node's only defence.
+        True (a documented alternative; docs/methods.md, "Trust on the joint node"): each
+        message's range is also tested by the default's trust rules (fg_refine.trust) against
+        the node's prior, the link's offset estimate removed, both limits set at
+        ``gate_false_alarm`` per check (fg_refine.trust.statistical_limits); a flagged sender
+        gets no slot while flagged, and the step reports the flags.
     """
 
     accel_sigma_mps2: float = 0.426
@@ -654,6 +660,7 @@ class JointConfig(_Validated):
     iterations: int = 4
     offset_prior_m: float = OFFSET_PRIOR_M
     fix_correlation: str = "estimated"
+    trust: bool = False
 
     def __post_init__(self) -> None:
         for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "huber_k",
@@ -664,3 +671,4 @@ class JointConfig(_Validated):
         v.real("JointConfig.gate_false_alarm", self.gate_false_alarm, low=0.0,
                high=1.0, low_open=True, high_open=True)
         v.choice("JointConfig.fix_correlation", self.fix_correlation, JOINT_FIX_CORRELATIONS)
+        v.boolean("JointConfig.trust", self.trust)

@@ -48,20 +48,33 @@ never observed). P is the joint (10 (k + 1))^2 covariance. One epoch t:
    pulls as an innovation of k sigma would), and a range beyond the gate, or to a neighbour
    whose fix just failed its gate, is left out.
 
+Order within an epoch: prediction, the own fix (step 4), then with ``JointConfig.trust`` the
+test of every message holding a fix against that prior: trust's smoothed NIS and mean of the
+residual d - o^_j - ||p_0 - z_j|| (o^_j the link's offset estimate, or 0 for a neighbour without
+a slot; its variance, or offset_prior_m^2, joins sigma^2; the fix z_j with its reported
+covariance, 0 where none, is independent of the prior), limits at gate_false_alarm, and a
+flagged sender gets no slot (step 2) while flagged; then steps 2, 3 and 5. Fusing the own fix
+before the neighbours' changes nothing in a linear update (the order of independent
+measurements does not matter), only which prior the gates see.
+
 The refined state is block 0's (p, P_pp). Rows are grouped into swarms by ``row // id_space``
 (a run of the simulator); neighbours' ids index UAVs of the same swarm.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from . import _validation as v
-from .config import JointConfig
+from .config import JointConfig, TrustConfig
 from .errors import FgRefineError
 from .fixerror import FixCorrelation
 from .integrity import chi2_quantile
 from .node import MODE_CODES, Candidates, StepClock, SwarmStep, new_regime
+from .trust import PairStore, TrustMemory, statistical_limits
+from .trust import update as trust_update
 
 __all__ = ["JointSwarm", "FixTrack", "BLOCK", "EPS"]
 
@@ -72,6 +85,16 @@ BLOCK = 10
 #: constraint p + e = z never makes the covariance singular (1e-4 of the variance changes no
 #: estimate by more than 1e-4 relative).
 EPS = 1e-4
+
+
+def trust_config(false_alarm: float) -> TrustConfig:
+    """The joint node's trust: the default's ``nis`` rules on the model's own normalised range
+    innovations, both limits at ``false_alarm`` per check (fg_refine.trust.statistical_limits,
+    over the default's memory nis_eta), no floor on the bias (each link's offset is a state, so
+    an honest link's constant offset leaves no bias in its innovations)."""
+    base = TrustConfig()
+    nis_limit, mean_limit = statistical_limits(false_alarm, base.nis_eta)
+    return replace(base, nis_limit=nis_limit, mean_limit=mean_limit, mean_floor_m=0.0)
 
 
 def _psd(p: np.ndarray) -> np.ndarray:
@@ -135,43 +158,50 @@ def fix_update(x, p, block, z, sigma, rows, gate: float = np.inf):
     return x, _psd(p), bad
 
 
+def _geometry(p, use, blk_a, blk_b):
+    """The position columns of blocks blk_a and blk_b (B, M, 3) (unused ranges point at blocks
+    0 and 1) and the covariance of p_a - p_b (B, M, 3, 3)."""
+    ar = np.arange(p.shape[0])[:, None, None, None]
+    ca = np.where(use, blk_a, 0)[..., None] * BLOCK + np.arange(3)
+    cb = np.where(use, blk_b, 1)[..., None] * BLOCK + np.arange(3)
+    p_rel = (p[ar, ca[..., None], ca[..., None, :]] + p[ar, cb[..., None], cb[..., None, :]]
+             - p[ar, ca[..., None], cb[..., None, :]] - p[ar, cb[..., None], ca[..., None, :]])
+    return ca, cb, p_rel
+
+
+def _linearised(xi, keep, ca, cb, p_rel, rng):
+    """(H (B, M, D) zero where not kept, the residuals d - ||p_a - p_b|| - o_b and the
+    ranges' second-order variances) at xi."""
+    b, d = xi.shape
+    m = keep.shape[1]
+    ar = np.arange(b)[:, None, None]
+    flat = np.arange(b * m)[:, None]
+    diff = xi[ar, ca] - xi[ar, cb]
+    dist = np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)
+    u = diff / dist[..., None]
+    h = np.zeros((b * m, d))
+    h[flat, ca.reshape(-1, 3)] = u.reshape(-1, 3)
+    h[flat, cb.reshape(-1, 3)] = -u.reshape(-1, 3)
+    h[flat[:, 0], (cb[..., 0] + 9).reshape(-1)] = 1.0  # the link's offset, in block b
+    h = np.where(keep[..., None], h.reshape(b, m, d), 0.0)
+    ap = ((np.eye(3) - u[..., :, None] * u[..., None, :]) / dist[..., None, None]) @ p_rel
+    offset = xi[ar[..., 0], cb[..., 0] + 9]
+    return (h, np.where(keep, rng - dist - offset, 0.0),
+            0.5 * np.einsum("bmij,bmji->bm", ap, ap))
+
+
 def range_update(x, p, use, blk_a, blk_b, rng, sigma, iterations: int, huber_k: float,
                  gate: float = np.inf):
     """Step 5: ranges d (B, M) between the positions of blocks blk_a and blk_b (B, M) where
     ``use``, sigma (B, M) m: an iterated EKF on all of them at once. A range whose innovation
     exceeds ``gate`` predicted sigmas is left out. Returns (x, P, the Huber weights (B, M), 0
     where unused or gated)."""
-    b, d = x.shape
     m = use.shape[1]
-    ar = np.arange(b)[:, None, None]
-    ca = np.where(use, blk_a, 0)[..., None] * BLOCK + np.arange(3)
-    cb = np.where(use, blk_b, 1)[..., None] * BLOCK + np.arange(3)
-    flat = np.arange(b * m)[:, None]
-    p_rel = (p[ar[..., None], ca[..., None], ca[..., None, :]]
-             + p[ar[..., None], cb[..., None], cb[..., None, :]]
-             - p[ar[..., None], ca[..., None], cb[..., None, :]]
-             - p[ar[..., None], cb[..., None], ca[..., None, :]])  # (B, M, 3, 3)
-
-    def linearised(xi, keep):
-        """(H (B, M, D) zero where not kept, the residuals d - ||p_a - p_b|| and the
-        second-order variances) at xi."""
-        diff = xi[ar, ca] - xi[ar, cb]
-        dist = np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)
-        u = diff / dist[..., None]
-        h = np.zeros((b * m, d))
-        h[flat, ca.reshape(-1, 3)] = u.reshape(-1, 3)
-        h[flat, cb.reshape(-1, 3)] = -u.reshape(-1, 3)
-        h[flat[:, 0], (cb[..., 0] + 9).reshape(-1)] = 1.0  # the link's offset, in block b
-        h = np.where(keep[..., None], h.reshape(b, m, d), 0.0)
-        ap = ((np.eye(3) - u[..., :, None] * u[..., None, :]) / dist[..., None, None]) @ p_rel
-        offset = xi[ar[..., 0], cb[..., 0] + 9]
-        return (h, np.where(keep, rng - dist - offset, 0.0),
-                0.5 * np.einsum("bmij,bmji->bm", ap, ap))
-
+    ca, cb, p_rel = _geometry(p, use, blk_a, blk_b)
     # Huber on each innovation at the prediction, in its predicted sigma; beyond the gate the
     # range is left out. A down-weighted range's innovation variance grows by 1 / w, so its pull
     # on the state is that of an innovation of k sigma whatever its size (bounded influence).
-    h, resid, curvature = linearised(x, use)
+    h, resid, curvature = _linearised(x, use, ca, cb, p_rel, rng)
     spread2 = np.einsum("bmd,bde,bme->bm", h, p, h) + sigma**2 + curvature
     e = np.abs(resid) / np.sqrt(spread2)
     keep = use & (e <= gate)
@@ -179,7 +209,7 @@ def range_update(x, p, use, blk_a, blk_b, rng, sigma, iterations: int, huber_k: 
     extra = np.where(keep, spread2 * (1.0 / np.maximum(weight, 1e-12) - 1.0), 0.0)
     xi = x
     for _ in range(iterations):
-        h, resid, curvature = linearised(xi, keep)
+        h, resid, curvature = _linearised(xi, keep, ca, cb, p_rel, rng)
         ph = p @ np.swapaxes(h, 1, 2)                                # (B, D, M)
         r = np.where(keep, sigma**2 + curvature + extra, 1.0)
         gain = ph @ np.linalg.inv(h @ ph + r[..., None] * np.eye(m))
@@ -278,6 +308,9 @@ class JointSwarm:
         self._gate = chi2_quantile(1.0 - config.gate_false_alarm, 3)
         self._range_gate = float(np.sqrt(chi2_quantile(1.0 - config.gate_false_alarm, 1)))
         self._clock = StepClock()
+        self._trust = TrustMemory(trust_config(config.gate_false_alarm)) if config.trust \
+            else None
+        self._flags = PairStore(0.0)  # 1 for a pair flagged at its last check
 
     def _marginalise(self, rows, slot: int) -> None:
         """Slot ``slot`` of ``rows`` (B,) dropped: its rows and columns of P cleared."""
@@ -322,7 +355,7 @@ class JointSwarm:
                         np.trace(self.sigma[ar, block], axis1=1, axis2=2), np.nan)
         return new_regime(rows, sigma, last)
 
-    def _select(self, cand: Candidates):
+    def _select(self, cand: Candidates, flagged):
         """The k best fresh links by quality among those with a message or a slot: (ids (B, k)
         -1 padded, position (B, k, 3), covariance (B, k, 3, 3), range, sigma (B, k), whether
         the message holds a position (B, k), whether that is a fix (B, k): a message whose
@@ -332,7 +365,7 @@ class JointSwarm:
         ids = np.asarray(cand.ids)
         finite = np.isfinite(np.asarray(cand.position, dtype=float)).all(axis=-1)
         slotted = ((ids[:, :, None] == self.slot_id[:, None, :]) & (ids[:, :, None] >= 0)).any(-1)
-        usable = (ids >= 0) & (finite | slotted)
+        usable = (ids >= 0) & (finite | slotted) & ~flagged
         order = np.argsort(np.where(usable, -cand.quality, np.inf), axis=1, kind="stable")[:, :k]
         if order.shape[1] < k:
             order = np.concatenate([order, np.zeros((b, k - order.shape[1]), dtype=int)], 1)
@@ -419,6 +452,42 @@ class JointSwarm:
             self._rho.observe(fixed.reshape(-1), z.reshape(-1, 3), self.sigma.reshape(-1, 3, 3),
                               (restarted & fixed).reshape(-1), dt)
 
+    def _keys(self, ids):
+        return np.arange(self.b)[:, None] * self.id_space + np.where(ids >= 0, ids, 0)
+
+    def _offsets(self, ids):
+        """Each candidate link's range offset (B, K) m and its variance m^2: its slot's
+        estimate, or the prior N(0, offset_prior_m^2) for a neighbour without a slot."""
+        match = (ids[:, :, None] == self.slot_id[:, None, :]) & (ids[:, :, None] >= 0)
+        col = BLOCK * (match.argmax(-1) + 1) + 9
+        ar = np.arange(self.b)[:, None]
+        slotted = match.any(-1)
+        return (np.where(slotted, self.x[ar, col], 0.0),
+                np.where(slotted, self.p[ar, col, col], self.config.offset_prior_m**2))
+
+    def _check(self, cand: Candidates, ref, ref_cov):
+        """Trust (fg_refine.trust, the default's test) of each message that holds a fix: its
+        range, less the link's offset (:meth:`_offsets`, whose variance joins the range's),
+        against the distance from this node's prior (its own fix fused) to that fix, whose
+        error is independent of the prior. Returns (which candidates (B, K) were checked,
+        which are flagged: at this check, or, for one not checked now, at its last)."""
+        ids = np.asarray(cand.ids)
+        keys = self._keys(ids)
+        if self._trust is None:
+            return np.zeros(ids.shape, dtype=bool), np.zeros(ids.shape, dtype=bool)
+        pos = np.asarray(cand.position, dtype=float)
+        fresh = (ids >= 0) & np.isfinite(pos).all(axis=-1) & ~cand.predicted()
+        cov = np.zeros(ids.shape + (3, 3)) if cand.covariance is None \
+            else np.nan_to_num(np.asarray(cand.covariance, dtype=float))
+        offset, offset_var = self._offsets(ids)
+        out = trust_update(self._trust, keys, fresh, ref, ref_cov,
+                           np.where(fresh[..., None], pos, 0.0),
+                           np.asarray(cand.range, dtype=float) - offset,
+                           np.sqrt(np.asarray(cand.sigma, dtype=float) ** 2 + offset_var),
+                           np.asarray(cand.quality), np.where(fresh[..., None, None], cov, 0.0))
+        self._flags.set(keys[fresh], out.flagged[fresh].astype(float))
+        return fresh, out.flagged | ((ids >= 0) & ~fresh & (self._flags.get(keys) > 0.5))
+
     def step(self, fix_available, fix_position, fix_covariance, cand: Candidates,
              now: float | None = None) -> SwarmStep:
         """One epoch for every row (the module docstring): the fix of this epoch (rows without
@@ -439,32 +508,35 @@ class JointSwarm:
         fpos = np.where(fa[:, None], fpos, 0.0)
         fcov = np.where(np.isnan(fcov).any(axis=(1, 2))[:, None, None] | ~fa[:, None, None],
                         cfg.unreported_sigma_m**2 * np.eye(3), fcov)
-        ids, position, cov, rng, sigma, has_msg, has_fix = self._select(cand)
         self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2,
                                  self._correlations(dt), self.sigma)
-        slot_of, opened = self._assign(ids, position, cov, has_msg)
-        fixed, z, restarted, jumped = self._neighbour_fixes(slot_of, opened, position, cov,
-                                                            has_fix)
         own = np.zeros(b, dtype=int)
         regime = self._new_regime(fa, own, fcov)
-        restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
         self._restart_error(regime, 0, fcov)
         self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa)
         self.sigma[fa, 0] = fcov[fa]
         self._seen[fa, 0] = True
+        prior_pos, prior_cov = self.x[:, :3].copy(), _psd(self.p[:, :3, :3])
+        fresh, flagged = self._check(cand, prior_pos, prior_cov)
+        ids, position, cov, rng, sigma, has_msg, has_fix = self._select(cand, flagged)
+        slot_of, opened = self._assign(ids, position, cov, has_msg)
+        fixed, z, restarted, jumped = self._neighbour_fixes(slot_of, opened, position, cov,
+                                                            has_fix)
+        restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
         self._observe(fixed, z, restarted, dt)
-        prior_pos, prior_cov = self.x[:, :3].copy(), self.p[:, :3, :3].copy()
         # a neighbour whose fix just contradicted its past gives no range this epoch
         heard = (slot_of >= 0) & (ids >= 0) & ~jumped
         self.x, self.p, weight = range_update(self.x, self.p, heard, np.zeros_like(slot_of),
                                               slot_of + 1, rng, sigma, cfg.iterations,
                                               cfg.huber_k, self._range_gate)
         used = weight > 0
-        return self._result(prior_pos, prior_cov, fa, ids, weight, used)
+        return self._result(prior_pos, prior_cov, fa, ids, weight, used,
+                            np.where(fresh, cand.ids, -1), flagged & fresh)
 
-    def _result(self, prior_pos, prior_cov, fix_available, ids, weight, used) -> SwarmStep:
-        """The epoch as a node's SwarmStep: nobody is flagged or checked (the gate and the
-        Huber weights are this node's robustness), no own-fix test."""
+    def _result(self, prior_pos, prior_cov, fix_available, ids, weight, used, checked,
+                flagged) -> SwarmStep:
+        """The epoch as a node's SwarmStep: the selected are never flagged (trust keeps the
+        flagged out of the slots); checked and checked_flagged are trust's; no own-fix test."""
         b, k = self.b, self.k
         mode = np.where(fix_available, MODE_CODES["fix"], MODE_CODES["loss"])
         n_used = used.sum(axis=1)
@@ -472,5 +544,4 @@ class JointSwarm:
                          prior_cov, ids, np.where(used, weight, 0.0),
                          np.zeros((b, k), dtype=bool), used, n_used,
                          np.where(n_used > 0, self.config.iterations, 0), np.ones(b, dtype=bool),
-                         np.zeros(b), np.full((b, 1), -1, dtype=np.int64),
-                         np.zeros((b, 1), dtype=bool), np.zeros(b, dtype=bool))
+                         np.zeros(b), checked, flagged, np.zeros(b, dtype=bool))

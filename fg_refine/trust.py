@@ -28,6 +28,7 @@ its front for one UAV with neighbour ids of any kind.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
@@ -37,6 +38,7 @@ from . import _validation as v
 from .config import TrustConfig
 from .errors import FgRefineError
 from .geometry import line_of_sight_variance
+from .integrity import chi2_quantile
 from .types import Neighbour, NeighbourId, check_neighbours
 
 __all__ = ["TrustTracker", "TrustUpdate", "TrustMemory", "TrustArrays", "update"]
@@ -108,6 +110,22 @@ class TrustArrays:
     weight: np.ndarray
 
 
+def statistical_limits(false_alarm: float, memory: float) -> tuple[float, float]:
+    """(nis_limit, mean_limit) of the ``nis`` rule whose false alarm per check is
+    ``false_alarm`` for an honest link whose residuals are N(0, 1) and white (a consistent
+    filter's normalised innovations). With memory eta, nbar = sum_n (1 - eta) eta^n eps^2 has
+    mean 1 and variance 2 (1 - eta) / (1 + eta): chi2_nu / nu with nu = (1 + eta) / (1 - eta)
+    matches both moments, and its (1 - alpha) quantile is the NIS limit. mbar is exactly
+    N(0, (1 - eta) / (1 + eta)); its limit is the two-sided normal quantile z_(1 - alpha / 2)
+    in those units."""
+    alpha = v.real("false_alarm", false_alarm, low=0.0, high=1.0, low_open=True,
+                   high_open=True)
+    eta = v.real("memory", memory, low=0.0, high=1.0, high_open=True)
+    nu = (1.0 + eta) / (1.0 - eta)
+    z = math.sqrt(chi2_quantile(1.0 - alpha, 1))
+    return chi2_quantile(1.0 - alpha, nu) / nu, z / math.sqrt(nu)
+
+
 def signed_residual(range_m, dist_m, trace_m2, los_m2, scale_m):
     """e of the mean test (module docstring): (d^ - ||p_ref - p^_j|| + b) / scale."""
     floor = np.maximum(np.maximum(dist_m, np.sqrt(trace_m2)), 1e-12)
@@ -155,23 +173,35 @@ def update(memory: TrustMemory, keys: np.ndarray, valid: np.ndarray, ref: np.nda
     scale, los, trace = _scales(ref, ref_cov, pos, sigma, nb_cov, valid,
                                 tc.residual_scale == "full")
     eps = np.abs(dist - range_m) / scale
-    nis = np.full(shape, np.nan)
-    mean = np.full(shape, np.nan)
     if not tc.enabled:
         weight = np.ones(shape) if tc.weight_rule == "gate" else quality.copy()
-        return TrustArrays(eps, np.exp(-0.5 * eps * eps), np.ones(shape), nis, mean,
+        nan = np.full(shape, np.nan)
+        return TrustArrays(eps, np.exp(-0.5 * eps * eps), np.ones(shape), nan, nan,
                            np.zeros(shape, dtype=bool), np.where(valid, weight, 0.0))
+    signed = signed_residual(range_m, dist, trace, los, scale) \
+        if tc.flag_rule == "nis" and np.isfinite(tc.mean_limit) else None
+    return judge(memory, keys, valid, eps, signed, scale, quality)
+
+
+def judge(memory: TrustMemory, keys: np.ndarray, valid: np.ndarray, eps: np.ndarray,
+          signed: np.ndarray | None, scale_m: np.ndarray, quality: np.ndarray) -> TrustArrays:
+    """The smoothing and flag rules of the module docstring on residuals already normalised:
+    eps (B, K) |residual| / scale, ``signed`` e (B, K) (or None: no mean test) and the scale
+    (B, K) m of the mean test's floor. Updates ``memory`` (trust enabled)."""
+    tc = memory.config
+    shape = valid.shape
+    nis = np.full(shape, np.nan)
+    mean = np.full(shape, np.nan)
     k = keys[valid]
     score = np.exp(-eps * eps / (2.0 * tc.lam * tc.lam))
     sbar = _smooth(memory.sbar, k, valid, tc.eta, score, shape)
     if tc.flag_rule == "nis":
         nis = _smooth(memory.nbar, k, valid, tc.nis_eta, eps * eps, shape)
         flagged = valid & (nis > tc.nis_limit)
-        if np.isfinite(tc.mean_limit):
-            e = signed_residual(range_m, dist, trace, los, scale)
-            mean = _smooth(memory.mbar, k, valid, tc.nis_eta, e, shape)
+        if signed is not None:
+            mean = _smooth(memory.mbar, k, valid, tc.nis_eta, signed, shape)
             flagged |= valid & (np.abs(mean) > tc.mean_limit) & (
-                np.abs(mean) * scale >= tc.mean_floor_m)
+                np.abs(mean) * scale_m >= tc.mean_floor_m)
     else:
         flagged = valid & (sbar < tc.s_min)
     weight = np.where(flagged, 0.0, 1.0 if tc.weight_rule == "gate" else quality * sbar)

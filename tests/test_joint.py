@@ -232,14 +232,17 @@ def test_fix_track_is_the_constant_velocity_kalman_filter_of_its_own_fixes():
     np.testing.assert_allclose(track.covariance[0], p[:3, :3], atol=1e-9)
 
 
-def _two_uavs(cfg=None, epochs=6, jump_at=None, range_bias=0.0):
+def _two_uavs(cfg=None, epochs=6, jump_at=None, range_bias=0.0, steps=None, patch=None):
     """Row 0 hears row 1 (id 1) of the same swarm each epoch; row 1 hears nobody. Returns the
-    nodes and the last step."""
+    nodes and the last step (every step appended to ``steps`` if given; ``patch`` applied to
+    the new node)."""
     cfg = cfg or fr.JointConfig(slots=2)
     truth = np.array([[0.0, 0.0, 10.0], [8.0, 3.0, 10.0]])
     rng = np.random.default_rng(7)
     cov = np.eye(3) * 4.0
     node = fr.JointSwarm(cfg, truth + rng.normal(size=(2, 3)), np.stack([cov, cov]), 2)
+    if patch is not None:
+        patch(node)
     step = None
     for t in range(epochs):
         fixes = truth + rng.normal(size=(2, 3)) * 2.0
@@ -252,6 +255,8 @@ def _two_uavs(cfg=None, epochs=6, jump_at=None, range_bias=0.0):
                           np.array([[0.5], [1.0]]), np.array([[0.6], [0.0]]),
                           np.zeros((2, 1)), np.array([[cov], [np.eye(3)]]))
         step = node.step([True, True], fixes, np.stack([cov, cov]), cand, now=float(t))
+        if steps is not None:
+            steps.append(step)
     return node, step
 
 
@@ -282,6 +287,28 @@ def test_a_report_that_jumps_restarts_the_slot_instead_of_dragging_us():
     assert node.x[0, lo] > 50.0                        # the slot restarted at the new report
     assert np.abs(node.p[0, :3, lo:lo + 3]).max() < np.abs(node.p[0, :3, :3]).max()
     assert np.linalg.norm(jumped.position[0] - calm.position[0]) < 1.0
+
+
+def test_with_trust_a_report_that_jumps_is_flagged_and_kept_out():
+    """JointConfig(trust=True): a report 100 m off is flagged at once and gets no slot, so it
+    moves us no more than the gate does without trust; a link whose ranges read 1.5 m long
+    (learnt by its offset state) is never flagged in 60 epochs."""
+    cfg = fr.JointConfig(slots=2, trust=True)
+    _, calm = _two_uavs(cfg, epochs=6)
+    steps = []
+    node, jumped = _two_uavs(cfg, epochs=6, jump_at=5, steps=steps)
+    assert not any(s.checked_flagged.any() for s in steps[:5])
+    assert jumped.checked[0, 0] == 1 and jumped.checked_flagged[0, 0]
+    assert (node.slot_id[0] == -1).all() and not jumped.used[0].any()
+    assert np.linalg.norm(jumped.position[0] - calm.position[0]) < 1.0
+    steps = []
+    _two_uavs(cfg, epochs=60, range_bias=1.5, steps=steps)
+    assert all(s.checked[0, 0] == 1 and not s.checked_flagged.any() for s in steps)
+    # without the offset removed the same link fails the mean test: the state is what saves it
+    steps = []
+    _two_uavs(cfg, epochs=60, range_bias=1.5, steps=steps,
+              patch=lambda n: setattr(n, "_offsets", lambda ids: (np.zeros(ids.shape),) * 2))
+    assert any(s.checked_flagged[0, 0] for s in steps)
 
 
 def test_a_neighbour_no_longer_heard_is_marginalised_and_its_slot_reused():

@@ -213,3 +213,31 @@ def test_score_rule_reports_no_nis():
     out = fr.TrustTracker(fr.TrustConfig.paper()).update(
         [0.0, 0.0, 0.0], [nb(1, [10.0, 0.0, 0.0], 13.0)])
     assert out.nis == {}
+
+
+def test_statistical_limits_by_hand_and_by_simulation():
+    """nu = (1 + eta) / (1 - eta) = 19 at eta = 0.9; the limits are the chi2_19 and two-sided
+    normal quantiles at alpha = 1e-3 (tables: 43.820 / 19 and 3.2905 / sqrt(19)); an honest
+    link's smoothed statistics exceed them about alpha of the time."""
+    from fg_refine.trust import statistical_limits
+
+    nis_limit, mean_limit = statistical_limits(1e-3, 0.9)
+    assert nis_limit == pytest.approx(43.820 / 19.0, rel=1e-4)
+    assert mean_limit == pytest.approx(3.2905 / math.sqrt(19.0), rel=1e-4)
+    rng = np.random.default_rng(3)
+    e = rng.normal(size=(400, 2000))
+    nbar, mbar = np.ones(400), np.zeros(400)
+    over_nis = over_mean = 0
+    for t in range(e.shape[1]):
+        nbar = 0.9 * nbar + 0.1 * e[:, t] ** 2
+        mbar = 0.9 * mbar + 0.1 * e[:, t]
+        if t >= 50:
+            over_nis += int((nbar > nis_limit).sum())
+            over_mean += int((np.abs(mbar) > mean_limit).sum())
+    n = 400 * (e.shape[1] - 50)
+    assert 0.3e-3 < over_nis / n < 3e-3        # the two-moment chi-square approximation
+    assert 0.6e-3 < over_mean / n < 1.6e-3     # exact: mbar is normal
+    with pytest.raises(fr.FgRefineError):
+        statistical_limits(0.0, 0.9)
+    with pytest.raises(fr.FgRefineError):
+        statistical_limits(1e-3, 1.0)
