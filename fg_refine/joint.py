@@ -63,17 +63,15 @@ The refined state is block 0's (p, P_pp). Rows are grouped into swarms by ``row 
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from . import _validation as v
-from .config import JointConfig, TrustConfig
+from .config import JointConfig
 from .errors import FgRefineError
 from .fixerror import FixCorrelation
 from .integrity import chi2_quantile
 from .node import MODE_CODES, Candidates, StepClock, SwarmStep, new_regime
-from .trust import PairStore, TrustMemory, statistical_limits
+from .trust import PairStore, TrustMemory, statistical_config
 from .trust import update as trust_update
 
 __all__ = ["JointSwarm", "FixTrack", "BLOCK", "EPS"]
@@ -85,16 +83,6 @@ BLOCK = 10
 #: constraint p + e = z never makes the covariance singular (1e-4 of the variance changes no
 #: estimate by more than 1e-4 relative).
 EPS = 1e-4
-
-
-def trust_config(false_alarm: float) -> TrustConfig:
-    """The joint node's trust: the default's ``nis`` rules on the model's own normalised range
-    innovations, both limits at ``false_alarm`` per check (fg_refine.trust.statistical_limits,
-    over the default's memory nis_eta), no floor on the bias (each link's offset is a state, so
-    an honest link's constant offset leaves no bias in its innovations)."""
-    base = TrustConfig()
-    nis_limit, mean_limit = statistical_limits(false_alarm, base.nis_eta)
-    return replace(base, nis_limit=nis_limit, mean_limit=mean_limit, mean_floor_m=0.0)
 
 
 def _psd(p: np.ndarray) -> np.ndarray:
@@ -308,7 +296,7 @@ class JointSwarm:
         self._gate = chi2_quantile(1.0 - config.gate_false_alarm, 3)
         self._range_gate = float(np.sqrt(chi2_quantile(1.0 - config.gate_false_alarm, 1)))
         self._clock = StepClock()
-        self._trust = TrustMemory(trust_config(config.gate_false_alarm)) if config.trust \
+        self._trust = TrustMemory(statistical_config(config.gate_false_alarm)) if config.trust \
             else None
         self._flags = PairStore(0.0)  # 1 for a pair flagged at its last check
 

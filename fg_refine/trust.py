@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -124,6 +124,16 @@ def statistical_limits(false_alarm: float, memory: float) -> tuple[float, float]
     nu = (1.0 + eta) / (1.0 - eta)
     z = math.sqrt(chi2_quantile(1.0 - alpha, 1))
     return chi2_quantile(1.0 - alpha, nu) / nu, z / math.sqrt(nu)
+
+
+def statistical_config(false_alarm: float) -> TrustConfig:
+    """The ``nis`` rules with both limits at ``false_alarm`` per check (statistical_limits, over
+    the default memory nis_eta) and no floor on the bias: the joint node's trust, whose
+    residuals have each link's offset estimate removed, so an honest link's constant offset
+    leaves no bias in them."""
+    base = TrustConfig()
+    nis_limit, mean_limit = statistical_limits(false_alarm, base.nis_eta)
+    return replace(base, nis_limit=nis_limit, mean_limit=mean_limit, mean_floor_m=0.0)
 
 
 def signed_residual(range_m, dist_m, trace_m2, los_m2, scale_m):
