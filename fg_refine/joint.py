@@ -343,6 +343,10 @@ class JointSwarm:
                         np.trace(self.sigma[ar, block], axis1=1, axis2=2), np.nan)
         return new_regime(rows, sigma, last)
 
+    def _slot_match(self, ids) -> np.ndarray:
+        """(B, K, k): whether column c's id (of ids (B, K)) holds slot s."""
+        return (ids[:, :, None] == self.slot_id[:, None, :]) & (ids[:, :, None] >= 0)
+
     def _select(self, cand: Candidates, flagged):
         """The k best fresh links by quality among those with a message or a slot: (ids (B, k)
         -1 padded, position (B, k, 3), covariance (B, k, 3, 3), range, sigma (B, k), whether
@@ -352,7 +356,7 @@ class JointSwarm:
         cfg, b, k = self.config, self.b, self.k
         ids = np.asarray(cand.ids)
         finite = np.isfinite(np.asarray(cand.position, dtype=float)).all(axis=-1)
-        slotted = ((ids[:, :, None] == self.slot_id[:, None, :]) & (ids[:, :, None] >= 0)).any(-1)
+        slotted = self._slot_match(ids).any(-1)
         usable = (ids >= 0) & (finite | slotted) & ~flagged
         order = np.argsort(np.where(usable, -cand.quality, np.inf), axis=1, kind="stable")[:, :k]
         if order.shape[1] < k:
@@ -371,7 +375,7 @@ class JointSwarm:
     def _assign(self, ids, position, cov, has_msg):
         """Step 1: slots kept, dropped and opened. Returns (the slot of each column (B, k), -1
         where none; the columns whose slot opened this epoch)."""
-        match = (self.slot_id[:, :, None] == ids[:, None, :]) & (ids[:, None, :] >= 0)
+        match = np.swapaxes(self._slot_match(ids), 1, 2)  # (B, slot, column)
         for s in np.flatnonzero((~match.any(-1) & (self.slot_id >= 0)).any(0)):
             rows = ~match[:, s].any(-1) & (self.slot_id[:, s] >= 0)
             self._marginalise(rows, s)
@@ -441,12 +445,13 @@ class JointSwarm:
                               (restarted & fixed).reshape(-1), dt)
 
     def _keys(self, ids):
+        """Trust's pair keys (B, K): row * id_space + the neighbour's id."""
         return np.arange(self.b)[:, None] * self.id_space + np.where(ids >= 0, ids, 0)
 
     def _offsets(self, ids):
         """Each candidate link's range offset (B, K) m and its variance m^2: its slot's
         estimate, or the prior N(0, offset_prior_m^2) for a neighbour without a slot."""
-        match = (ids[:, :, None] == self.slot_id[:, None, :]) & (ids[:, :, None] >= 0)
+        match = self._slot_match(ids)
         col = BLOCK * (match.argmax(-1) + 1) + 9
         ar = np.arange(self.b)[:, None]
         slotted = match.any(-1)
@@ -460,9 +465,9 @@ class JointSwarm:
         error is independent of the prior. Returns (which candidates (B, K) were checked,
         which are flagged: at this check, or, for one not checked now, at its last)."""
         ids = np.asarray(cand.ids)
-        keys = self._keys(ids)
         if self._trust is None:
             return np.zeros(ids.shape, dtype=bool), np.zeros(ids.shape, dtype=bool)
+        keys = self._keys(ids)
         pos = np.asarray(cand.position, dtype=float)
         fresh = (ids >= 0) & np.isfinite(pos).all(axis=-1) & ~cand.predicted()
         cov = np.zeros(ids.shape + (3, 3)) if cand.covariance is None \

@@ -183,35 +183,23 @@ def update(memory: TrustMemory, keys: np.ndarray, valid: np.ndarray, ref: np.nda
     scale, los, trace = _scales(ref, ref_cov, pos, sigma, nb_cov, valid,
                                 tc.residual_scale == "full")
     eps = np.abs(dist - range_m) / scale
-    if not tc.enabled:
-        weight = np.ones(shape) if tc.weight_rule == "gate" else quality.copy()
-        nan = np.full(shape, np.nan)
-        return TrustArrays(eps, np.exp(-0.5 * eps * eps), np.ones(shape), nan, nan,
-                           np.zeros(shape, dtype=bool), np.where(valid, weight, 0.0))
-    signed = signed_residual(range_m, dist, trace, los, scale) \
-        if tc.flag_rule == "nis" and np.isfinite(tc.mean_limit) else None
-    return judge(memory, keys, valid, eps, signed, scale, quality)
-
-
-def judge(memory: TrustMemory, keys: np.ndarray, valid: np.ndarray, eps: np.ndarray,
-          signed: np.ndarray | None, scale_m: np.ndarray, quality: np.ndarray) -> TrustArrays:
-    """The smoothing and flag rules of the module docstring on residuals already normalised:
-    eps (B, K) |residual| / scale, ``signed`` e (B, K) (or None: no mean test) and the scale
-    (B, K) m of the mean test's floor. Updates ``memory`` (trust enabled)."""
-    tc = memory.config
-    shape = valid.shape
     nis = np.full(shape, np.nan)
     mean = np.full(shape, np.nan)
+    if not tc.enabled:
+        weight = np.ones(shape) if tc.weight_rule == "gate" else quality.copy()
+        return TrustArrays(eps, np.exp(-0.5 * eps * eps), np.ones(shape), nis, mean,
+                           np.zeros(shape, dtype=bool), np.where(valid, weight, 0.0))
     k = keys[valid]
     score = np.exp(-eps * eps / (2.0 * tc.lam * tc.lam))
     sbar = _smooth(memory.sbar, k, valid, tc.eta, score, shape)
     if tc.flag_rule == "nis":
         nis = _smooth(memory.nbar, k, valid, tc.nis_eta, eps * eps, shape)
         flagged = valid & (nis > tc.nis_limit)
-        if signed is not None:
-            mean = _smooth(memory.mbar, k, valid, tc.nis_eta, signed, shape)
+        if np.isfinite(tc.mean_limit):
+            e = signed_residual(range_m, dist, trace, los, scale)
+            mean = _smooth(memory.mbar, k, valid, tc.nis_eta, e, shape)
             flagged |= valid & (np.abs(mean) > tc.mean_limit) & (
-                np.abs(mean) * scale_m >= tc.mean_floor_m)
+                np.abs(mean) * scale >= tc.mean_floor_m)
     else:
         flagged = valid & (sbar < tc.s_min)
     weight = np.where(flagged, 0.0, 1.0 if tc.weight_rule == "gate" else quality * sbar)
