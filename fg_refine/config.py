@@ -649,6 +649,12 @@ class JointConfig(_Validated):
         the node's prior, the link's offset estimate removed, both limits set at
         ``gate_false_alarm`` per check (fg_refine.trust.statistical_limits); a flagged sender
         gets no slot while flagged, and the step reports the flags.
+    relays : False (preset ``joint``). True (a documented alternative; docs/methods.md,
+        "Two-hop relays on the joint node"): each message also relays what its sender heard
+        this epoch (each fix with its covariance and the range the sender measured to it), and
+        UAVs two hops away take the slots the direct ones leave free, tied in by the relay's
+        range (fg_refine.joint, "Relays"). Needs every UAV of each swarm as a row of the
+        JointSwarm (the simulator's layout).
     """
 
     accel_sigma_mps2: float = 0.426
@@ -661,6 +667,7 @@ class JointConfig(_Validated):
     offset_prior_m: float = OFFSET_PRIOR_M
     fix_correlation: str = "estimated"
     trust: bool = False
+    relays: bool = False
 
     def __post_init__(self) -> None:
         for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "huber_k",
@@ -672,3 +679,4 @@ class JointConfig(_Validated):
                high=1.0, low_open=True, high_open=True)
         v.choice("JointConfig.fix_correlation", self.fix_correlation, JOINT_FIX_CORRELATIONS)
         v.boolean("JointConfig.trust", self.trust)
+        v.boolean("JointConfig.relays", self.relays)

@@ -57,6 +57,15 @@ flagged sender gets no slot (step 2) while flagged; then steps 2, 3 and 5. Fusin
 before the neighbours' changes nothing in a linear update (the order of independent
 measurements does not matter), only which prior the gates see.
 
+Relays (``JointConfig.relays``, off in preset ``joint``): each message also carries what its
+sender a heard this epoch, the fix z_j and covariance of each UAV j it heard and the range
+d_aj it measured to j (a second broadcast after the ranging exchange). A UAV j that this node
+does not hear itself, relayed by a neighbour a that it does hear (the best such a by
+q_ia q_aj), is a candidate ranked after every direct one, so it takes only a slot the direct
+ones leave free. Its slot is the same block; its range is d_aj = ||p_a - p_j|| + o_j + n
+between a's block and j's, o_j now the offset of the link a -> j (restarted at its prior
+whenever the slot's link changes: another relay, or direct <-> relayed). Nothing else changes.
+
 The refined state is block 0's (p, P_pp). Rows are grouped into swarms by ``row // id_space``
 (a run of the simulator); neighbours' ids index UAVs of the same swarm.
 """
@@ -286,6 +295,11 @@ class JointSwarm:
         self.p = np.tile(np.eye(self.d), (b, 1, 1))
         _start(self.x, self.p, pos, cov, config.speed_sigma_mps)
         self.slot_id = np.full((b, k), -1, dtype=np.int64)
+        #: the neighbour whose relayed range ties each slot's UAV in (-1: this node ranges it)
+        self.slot_via = np.full((b, k), -1, dtype=np.int64)
+        if config.relays and b % self.id_space:
+            raise FgRefineError(f"JointConfig.relays needs every UAV of each swarm as a row (B a "
+                                f"multiple of id_space = {self.id_space}), got B = {b}")
         #: each block's last reported fix covariance, and whether it has had a fix since its
         #: block (re)started
         self.sigma = np.tile(np.eye(3), (b, k + 1, 1, 1))
@@ -347,7 +361,7 @@ class JointSwarm:
         """(B, K, k): whether column c's id (of ids (B, K)) holds slot s."""
         return (ids[:, :, None] == self.slot_id[:, None, :]) & (ids[:, :, None] >= 0)
 
-    def _select(self, cand: Candidates, flagged):
+    def _select(self, cand: Candidates, flagged, via):
         """The k best fresh links by quality among those with a message or a slot: (ids (B, k)
         -1 padded, position (B, k, 3), covariance (B, k, 3, 3), range, sigma (B, k), whether
         the message holds a position (B, k), whether that is a fix (B, k): a message whose
@@ -370,7 +384,8 @@ class JointSwarm:
         fresh = finite & ~cand.predicted()
         return (np.where(keep, ids[ar, order], -1), np.asarray(cand.position)[ar, order], cov,
                 np.asarray(cand.range)[ar, order], np.asarray(cand.sigma)[ar, order],
-                keep & finite[ar, order], keep & fresh[ar, order])
+                keep & finite[ar, order], keep & fresh[ar, order],
+                np.where(keep, via[ar, order], -1))
 
     def _assign(self, ids, position, cov, has_msg):
         """Step 1: slots kept, dropped and opened. Returns (the slot of each column (B, k), -1
@@ -395,6 +410,20 @@ class JointSwarm:
                 self.slot_id[r, slot] = ids[r, c]
             slot_of[rows, c] = s[rows]
         return slot_of, new
+
+    def _relay_blocks(self, slot_of, opened, via):
+        """Each column's range's first block (B, k): 0 (this node) for a direct one, the relay's
+        block for a relayed one (-1 if the relay holds no slot). A slot whose link changed (its
+        relay, or direct <-> relayed) starts its offset afresh."""
+        ar = np.arange(self.b)[:, None]
+        s = np.maximum(slot_of, 0)
+        changed = (slot_of >= 0) & ~opened & (self.slot_via[ar, s] != via)
+        for slot in np.unique(s[changed]):
+            self._restart_offset((changed & (s == slot)).any(1), slot + 1)
+        rows, cols = np.nonzero(slot_of >= 0)
+        self.slot_via[rows, slot_of[rows, cols]] = via[rows, cols]
+        match = (via[:, :, None] == self.slot_id[:, None, :]) & (via[:, :, None] >= 0)
+        return np.where(via < 0, 0, np.where(match.any(-1), match.argmax(-1) + 1, -1))
 
     def _neighbour_fixes(self, slot_of, opened, position, cov, has_fix):
         """Step 2: each kept slot's fix; a new error where its covariance changed regime, a
@@ -481,6 +510,65 @@ class JointSwarm:
         self._flags.set(keys[fresh], out.flagged[fresh].astype(float))
         return fresh, out.flagged | ((ids >= 0) & ~fresh & (self._flags.get(keys) > 0.5))
 
+    def _with_relays(self, cand: Candidates, flagged):
+        """The candidates and, after them, up to k UAVs two hops away: each message heard also
+        relays the messages its sender heard this epoch (the fix and covariance it heard and the
+        range it measured). A UAV this node hears itself, or this node, is not taken from a
+        relay; of several relays of one UAV the best by q_ia q_aj is. Returns (the candidates
+        (B, C + k), their relaying neighbour's id (B, C + k), -1 for a direct one); a relayed
+        one's quality is q_ia q_aj - 2, below every direct one."""
+        b, k, n = self.b, self.k, self.id_space
+        ids = np.asarray(cand.ids)
+        pos = np.asarray(cand.position, dtype=float)
+        c = ids.shape[1]
+        heard = (ids >= 0) & np.isfinite(pos).all(-1) & ~flagged
+        sender = (np.arange(b) // n * n)[:, None] + np.maximum(ids, 0)       # (B, C)
+        rid = ids[sender]                                                    # (B, C, C)
+        ok = heard[..., None] & (rid >= 0) & np.isfinite(pos[sender]).all(-1)
+        ok &= rid != (np.arange(b) % n)[:, None, None]
+        ok &= ~(rid[..., None] == ids[:, None, None, :]).any(-1)
+        q = np.where(ok, cand.quality[:, :, None] * np.asarray(cand.quality)[sender], -np.inf)
+        q, rid = q.reshape(b, c * c), np.where(ok, rid, -1).reshape(b, c * c)
+        # of each relayed id the best relay: sort by (id, -q), keep the first of each id
+        order = np.lexsort((-q, rid), axis=1)
+        rs, qs = np.take_along_axis(rid, order, 1), np.take_along_axis(q, order, 1)
+        first = np.ones_like(rs, dtype=bool)
+        first[:, 1:] = rs[:, 1:] != rs[:, :-1]
+        qs = np.where(first & (rs >= 0), qs, -np.inf)
+        best = np.argsort(-qs, axis=1, kind="stable")[:, :k]
+        flat = np.take_along_axis(order, best, 1)                           # (B, k) of C * C
+        take = np.isfinite(np.take_along_axis(qs, best, 1))
+        col_s, col_j = flat // c, flat % c  # the relay's column, and the relayed one's in its row
+        ar = np.arange(b)[:, None]
+        srow = sender[ar, col_s]
+
+        def both(direct, relayed):
+            return np.concatenate([direct, relayed], axis=1)
+
+        cov = None if cand.covariance is None else both(
+            cand.covariance, np.asarray(cand.covariance)[srow, col_j])
+        ind = None if cand.independent is None else both(
+            cand.independent, np.asarray(cand.independent)[srow, col_j])
+        out = Candidates(both(ids, np.where(take, ids[srow, col_j], -1)),
+                         both(pos, pos[srow, col_j]),
+                         both(cand.range, np.asarray(cand.range)[srow, col_j]),
+                         both(cand.sigma, np.asarray(cand.sigma)[srow, col_j]),
+                         both(cand.quality, np.take_along_axis(qs, best, 1) - 2.0),
+                         both(cand.stamp, np.asarray(cand.stamp)[srow, col_j]), cov,
+                         independent=ind)
+        return out, both(np.full((b, c), -1), np.where(take, ids[ar, col_s], -1)), \
+            both(flagged, np.zeros(take.shape, dtype=bool))
+
+    def _restart_offset(self, rows, block: int) -> None:
+        """Block ``block``'s range offset of ``rows`` back to its prior, uncorrelated (the link
+        it stands for changed)."""
+        col = BLOCK * block + 9
+        r = np.flatnonzero(rows)
+        self.p[r, col, :] = 0.0
+        self.p[r, :, col] = 0.0
+        self.p[r, col, col] = self.config.offset_prior_m**2
+        self.x[r, col] = 0.0
+
     def step(self, fix_available, fix_position, fix_covariance, cand: Candidates,
              now: float | None = None) -> SwarmStep:
         """One epoch for every row (the module docstring): the fix of this epoch (rows without
@@ -511,15 +599,21 @@ class JointSwarm:
         self._seen[fa, 0] = True
         prior_pos, prior_cov = self.x[:, :3].copy(), _psd(self.p[:, :3, :3])
         fresh, flagged = self._check(cand, prior_pos, prior_cov)
-        ids, position, cov, rng, sigma, has_msg, has_fix = self._select(cand, flagged)
+        if cfg.relays:
+            pool, via_all, flagged_all = self._with_relays(cand, flagged)
+        else:
+            pool, via_all, flagged_all = cand, np.full(flagged.shape, -1), flagged
+        ids, position, cov, rng, sigma, has_msg, has_fix, via = self._select(pool, flagged_all,
+                                                                             via_all)
         slot_of, opened = self._assign(ids, position, cov, has_msg)
+        blk_a = self._relay_blocks(slot_of, opened, via)
         fixed, z, restarted, jumped = self._neighbour_fixes(slot_of, opened, position, cov,
                                                             has_fix)
         restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
         self._observe(fixed, z, restarted, dt)
         # a neighbour whose fix just contradicted its past gives no range this epoch
-        heard = (slot_of >= 0) & (ids >= 0) & ~jumped
-        self.x, self.p, weight = range_update(self.x, self.p, heard, np.zeros_like(slot_of),
+        heard = (slot_of >= 0) & (ids >= 0) & ~jumped & (blk_a >= 0)
+        self.x, self.p, weight = range_update(self.x, self.p, heard, np.maximum(blk_a, 0),
                                               slot_of + 1, rng, sigma, cfg.iterations,
                                               cfg.huber_k, self._range_gate)
         used = weight > 0

@@ -325,12 +325,73 @@ def test_a_neighbour_no_longer_heard_is_marginalised_and_its_slot_reused():
     np.testing.assert_allclose(node.x[0, BLOCK:BLOCK + 3], [5.0, 0, 0], atol=5.0)
 
 
+def _chain(cfg, epochs, direct_from=None, bias_12=0.0):
+    """Rows 0, 1, 2 of one swarm in a line: 0 and 2 hear 1, 1 hears both (and, from epoch
+    ``direct_from``, 0 hears 2 as well). Row 1's range to 2 reads ``bias_12`` long. Returns the
+    nodes and their last step."""
+    truth = np.array([[0.0, 0.0, 10.0], [9.0, 2.0, 10.0], [17.0, -3.0, 11.0]])
+    rng = np.random.default_rng(3)
+    cov = np.eye(3) * 4.0
+    node = fr.JointSwarm(cfg, truth + rng.normal(size=(3, 3)), np.stack([cov] * 3), 3)
+    step = None
+    for t in range(epochs):
+        fixes = truth + rng.normal(size=(3, 3)) * 2.0
+        hears = [[1], [0, 2], [1]]
+        if direct_from is not None and t >= direct_from:
+            hears[0] = [1, 2]
+        ids = np.full((3, 2), -1)
+        pos, rngs = np.zeros((3, 2, 3)), np.zeros((3, 2))
+        for i, heard in enumerate(hears):
+            for c, j in enumerate(heard):
+                ids[i, c], pos[i, c] = j, fixes[j]
+                rngs[i, c] = np.linalg.norm(truth[i] - truth[j]) + rng.normal() * 0.5 \
+                    + (bias_12 if (i, j) == (1, 2) else 0.0)
+        cand = Candidates(ids, pos, rngs, np.full((3, 2), 0.5), np.full((3, 2), 0.6),
+                          np.zeros((3, 2)), np.broadcast_to(cov, (3, 2, 3, 3)).copy())
+        step = node.step([True] * 3, fixes, np.stack([cov] * 3), cand, now=float(t))
+    return node, step
+
+
+def test_relays_bring_a_uav_two_hops_away_into_a_free_slot_tied_by_the_relays_range():
+    """JointConfig(relays=True): row 0 hears only 1, which relays 2's fix and its range to 2;
+    2 takes row 0's free slot, the relayed range is ||p_1 - p_2|| + o_2 (a relay whose range
+    reads 1.5 m long is learnt in 2's offset), row 0 ends more certain than without relays, and
+    once row 0 hears 2 itself the slot is kept and its offset starts again."""
+    cfg = fr.JointConfig(slots=2, relays=True)
+    plain, plain_step = _chain(fr.JointConfig(slots=2), 40)
+    node, step = _chain(cfg, 40, bias_12=1.5)
+    slot = {int(j): s for s, j in enumerate(node.slot_id[0])}
+    assert set(slot) == {1, 2}
+    assert node.slot_via[0, slot[2]] == 1 and node.slot_via[0, slot[1]] == -1
+    assert step.used[0].sum() == 2 and plain_step.used[0].sum() == 1
+    col = BLOCK * (slot[2] + 1) + 9
+    offset, sd = node.x[0, col], np.sqrt(node.p[0, col, col])
+    assert abs(offset - 1.5) < 3 * sd and sd < 0.5 * cfg.offset_prior_m
+    assert (plain.slot_id[0] == [1, -1]).all()
+    _, calm = _chain(cfg, 40)
+    assert np.trace(calm.covariance[0]) < np.trace(plain_step.covariance[0])
+    switched, _ = _chain(cfg, 41, direct_from=40, bias_12=1.5)
+    s2 = int(np.flatnonzero(switched.slot_id[0] == 2)[0])
+    col = BLOCK * (s2 + 1) + 9
+    assert switched.slot_via[0, s2] == -1 and switched.p[0, col, col] > 4 * sd**2
+    assert abs(switched.x[0, col]) < abs(offset)
+
+
+def test_relays_change_nothing_when_nobody_is_two_hops_away():
+    _, plain = _two_uavs(fr.JointConfig(slots=2), epochs=8)
+    _, relayed = _two_uavs(fr.JointConfig(slots=2, relays=True), epochs=8)
+    np.testing.assert_array_equal(relayed.position, plain.position)
+    np.testing.assert_array_equal(relayed.covariance, plain.covariance)
+
+
 @settings(max_examples=25, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(1, 4))
-def test_the_joint_covariance_stays_symmetric_positive_definite(seed, slots):
+@given(st.integers(0, 2**31 - 1), st.integers(1, 4), st.booleans())
+def test_the_joint_covariance_stays_symmetric_positive_definite(seed, slots, relays):
+    """Every UAV hears every other (or, with relays, a random half of them, so that some are two
+    hops away)."""
     rng = np.random.default_rng(seed)
     n = 5
-    cfg = fr.JointConfig(slots=slots)
+    cfg = fr.JointConfig(slots=slots, relays=relays)
     truth = rng.uniform(0, 20, size=(n, 3))
     node = fr.JointSwarm(cfg, truth + rng.normal(size=(n, 3)), np.tile(np.eye(3) * 9, (n, 1, 1)),
                          n)
@@ -339,6 +400,8 @@ def test_the_joint_covariance_stays_symmetric_positive_definite(seed, slots):
         fixes = truth + rng.normal(size=(n, 3)) * 2
         sent = np.where(have[:, None], fixes, np.nan)  # each message: the sender's fix now
         ids = np.array([[j for j in range(n) if j != i] for i in range(n)])
+        if relays:
+            ids = np.where(rng.uniform(size=ids.shape) < 0.5, ids, -1)
         dist = np.linalg.norm(truth[:, None] - truth[ids], axis=-1)
         cov = np.tile(np.eye(3) * 4, (n, n - 1, 1, 1))
         cand = Candidates(ids, sent[ids], dist + rng.normal(size=dist.shape) * 0.5,
@@ -367,6 +430,10 @@ def test_joint_bad_input():
         fr.JointConfig(gate_false_alarm=1.0)
     with pytest.raises(fr.FgRefineError, match="finite"):
         fr.JointSwarm(None, np.full((1, 3), np.nan), np.eye(3)[None], 2)
+    with pytest.raises(fr.FgRefineError, match="relays needs every UAV"):
+        fr.JointSwarm(fr.JointConfig(relays=True), np.zeros((1, 3)), np.eye(3)[None], 2)
+    with pytest.raises(fr.FgRefineError, match="relays"):
+        fr.JointConfig(relays=1)
     node = fr.JointSwarm(None, np.zeros((1, 3)), np.eye(3)[None], 2)
     empty = _cand([[-1]], np.zeros(3), np.eye(3), [0.0])
     node.step([False], np.zeros((1, 3)), np.eye(3)[None], empty, now=5.0)
