@@ -339,15 +339,20 @@ class JointSwarm:
         self.sigma[r, slot + 1] = s
         self._seen[r, slot + 1] = True
 
+    def _reset(self, rows, cols: slice, cov) -> None:
+        """The states ``cols`` of ``rows`` (B,) back to 0 with covariance ``cov`` (one per row,
+        or one for all), their correlations with everything dropped."""
+        r = np.flatnonzero(rows)
+        self.p[r, cols, :] = 0.0
+        self.p[r, :, cols] = 0.0
+        self.p[r, cols, cols] = cov[r] if np.ndim(cov) == 3 else cov
+        self.x[r, cols] = 0.0
+
     def _restart_error(self, rows, block: int, sigma) -> None:
         """A new error process in ``block`` of ``rows``: e = 0, P_ee = sigma, e's correlations
         dropped (the receiver changed its mode, and its error with it)."""
         lo = BLOCK * block + 6
-        r = np.flatnonzero(rows)
-        self.p[r, lo:lo + 3, :] = 0.0
-        self.p[r, :, lo:lo + 3] = 0.0
-        self.p[r, lo:lo + 3, lo:lo + 3] = sigma[r]
-        self.x[r, lo:lo + 3] = 0.0
+        self._reset(rows, slice(lo, lo + 3), sigma)
 
     def _new_regime(self, rows, block, sigma) -> np.ndarray:
         """Rows (of ``rows``) whose fix covariance sigma (B, 3, 3) starts a new error in their
@@ -419,10 +424,12 @@ class JointSwarm:
         s = np.maximum(slot_of, 0)
         changed = (slot_of >= 0) & ~opened & (self.slot_via[ar, s] != via)
         for slot in np.unique(s[changed]):
-            self._restart_offset((changed & (s == slot)).any(1), slot + 1)
+            col = BLOCK * (slot + 1) + 9  # the link's offset, back to its prior
+            self._reset((changed & (s == slot)).any(1), slice(col, col + 1),
+                        self.config.offset_prior_m**2)
         rows, cols = np.nonzero(slot_of >= 0)
         self.slot_via[rows, slot_of[rows, cols]] = via[rows, cols]
-        match = (via[:, :, None] == self.slot_id[:, None, :]) & (via[:, :, None] >= 0)
+        match = self._slot_match(via)
         return np.where(via < 0, 0, np.where(match.any(-1), match.argmax(-1) + 1, -1))
 
     def _neighbour_fixes(self, slot_of, opened, position, cov, has_fix):
@@ -527,7 +534,8 @@ class JointSwarm:
         ok = heard[..., None] & (rid >= 0) & np.isfinite(pos[sender]).all(-1)
         ok &= rid != (np.arange(b) % n)[:, None, None]
         ok &= ~(rid[..., None] == ids[:, None, None, :]).any(-1)
-        q = np.where(ok, cand.quality[:, :, None] * np.asarray(cand.quality)[sender], -np.inf)
+        quality = np.asarray(cand.quality, dtype=float)
+        q = np.where(ok, quality[:, :, None] * quality[sender], -np.inf)
         q, rid = q.reshape(b, c * c), np.where(ok, rid, -1).reshape(b, c * c)
         # of each relayed id the best relay: sort by (id, -q), keep the first of each id
         order = np.lexsort((-q, rid), axis=1)
@@ -558,16 +566,6 @@ class JointSwarm:
                          independent=ind)
         return out, both(np.full((b, c), -1), np.where(take, ids[ar, col_s], -1)), \
             both(flagged, np.zeros(take.shape, dtype=bool))
-
-    def _restart_offset(self, rows, block: int) -> None:
-        """Block ``block``'s range offset of ``rows`` back to its prior, uncorrelated (the link
-        it stands for changed)."""
-        col = BLOCK * block + 9
-        r = np.flatnonzero(rows)
-        self.p[r, col, :] = 0.0
-        self.p[r, :, col] = 0.0
-        self.p[r, col, col] = self.config.offset_prior_m**2
-        self.x[r, col] = 0.0
 
     def step(self, fix_available, fix_position, fix_covariance, cand: Candidates,
              now: float | None = None) -> SwarmStep:
@@ -606,7 +604,8 @@ class JointSwarm:
         ids, position, cov, rng, sigma, has_msg, has_fix, via = self._select(pool, flagged_all,
                                                                              via_all)
         slot_of, opened = self._assign(ids, position, cov, has_msg)
-        blk_a = self._relay_blocks(slot_of, opened, via)
+        blk_a = self._relay_blocks(slot_of, opened, via) if cfg.relays \
+            else np.zeros_like(slot_of)
         fixed, z, restarted, jumped = self._neighbour_fixes(slot_of, opened, position, cov,
                                                             has_fix)
         restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
