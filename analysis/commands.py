@@ -188,13 +188,13 @@ def _add_witness_bound(sub) -> None:
     """The perfect-witness detection yardstick (analysis.witness_bound): it runs in this process
     and draws no figure, so it takes none of the experiments' executor, backend, preset or
     figure options."""
-    from .witness_bound import ATTACKS
+    from sim.adversary import SPOOFED_FIX_ONSETS
 
     p = sub.add_parser("witness-bound", help="how soon a node with perfect witnesses could "
                        "catch its own spoofed fix: witness_bound.csv")
     p.add_argument("--config", type=Path, metavar="FILE",
                    help="scenario TOML; keys left out take the published values")
-    p.add_argument("--attack", choices=tuple(ATTACKS), default="gnss-drift",
+    p.add_argument("--attack", choices=tuple(SPOOFED_FIX_ONSETS), default="gnss-drift",
                    help="the attack on the victims' own fixes (default gnss-drift)")
     p.add_argument("--fractions", type=_fractions, default=[0.2, 0.3],
                    help="victim fractions, each in (0, 1) (default 0.2,0.3)")

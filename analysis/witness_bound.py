@@ -32,16 +32,12 @@ import pandas as pd
 
 import sim
 from fg_refine.integrity import chi2_quantile
-from sim.adversary import DRIFT_ONSET_EPOCH, JUMP_ONSET_EPOCH
+from sim.adversary import SPOOFED_FIX_ONSETS as ATTACKS
 from sim.world import RunDraws
 
 from .experiments import run_seeds
 
 __all__ = ["perfect_witness_detection", "ATTACKS"]
-
-#: The attacks whose fix this yardstick tests, and the onset of each.
-ATTACKS = {"gnss-drift": DRIFT_ONSET_EPOCH, "gnss-regional": DRIFT_ONSET_EPOCH,
-           "gnss-jump": JUMP_ONSET_EPOCH}
 
 
 def _world(scenario: sim.Scenario, seeds: list[int]):

@@ -44,11 +44,16 @@ import numpy as np
 from .scenario import OWN_FIX_ATTACKS, Adversary
 
 __all__ = ["ATTACK_MODELS", "make_attack", "Spoofing", "CovarianceLie", "RangeBias",
-           "Collusion", "Drift", "OnOff", "OwnFix", "DRIFT_ONSET_EPOCH", "JUMP_ONSET_EPOCH"]
+           "Collusion", "Drift", "OnOff", "OwnFix", "DRIFT_ONSET_EPOCH", "JUMP_ONSET_EPOCH",
+           "SPOOFED_FIX_ONSETS"]
 
 #: When the own-fix attacks start: after the published 10-epoch cold start.
 DRIFT_ONSET_EPOCH = 12
 JUMP_ONSET_EPOCH = 15
+#: The epoch at which each attack that spoofs the victims' fixes starts (gnss-denied jams them
+#: instead, from DRIFT_ONSET_EPOCH).
+SPOOFED_FIX_ONSETS = {"gnss-drift": DRIFT_ONSET_EPOCH, "gnss-regional": DRIFT_ONSET_EPOCH,
+                      "gnss-jump": JUMP_ONSET_EPOCH}
 
 
 def _isotropic(sigma_m: float, n: int) -> np.ndarray:
@@ -223,7 +228,7 @@ class OwnFix:
 
     @property
     def onset(self) -> int:
-        return JUMP_ONSET_EPOCH if self.kind == "gnss-jump" else DRIFT_ONSET_EPOCH
+        return SPOOFED_FIX_ONSETS.get(self.kind, DRIFT_ONSET_EPOCH)
 
     def apply(self, epoch: int, dt_s: float, truth, fix_pos, available, n_victims: int) -> None:
         """Spoof or jam this epoch's fixes of the victims (in place); ``truth`` (N, 3)."""

@@ -265,8 +265,10 @@ def test_workers_fork_on_linux_unless_a_thread_runs_or_gtsam_is_loaded():
 
 
 def test_a_command_starts_without_pandas():
-    # the process pool's workers fork from the command before pandas is imported
+    # the process pool's workers fork from the command before pandas is imported; building
+    # the parser (every subcommand's choices) must not import it either
     code = ("import sys, analysis.commands, analysis.experiments, analysis.executors; "
+            "analysis.commands.build_parser(); "
             "print([m for m in ('pandas', 'matplotlib') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
