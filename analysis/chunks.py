@@ -31,7 +31,7 @@ import numpy as np
 
 import sim
 
-__all__ = ["Task", "REDUCERS", "compute", "as_frame", "watch_parent"]
+__all__ = ["Task", "REDUCERS", "compute", "as_frame", "twins", "watch_parent"]
 
 #: How often a pool worker checks that the process that started it is still there (s).
 PARENT_POLL_S = 0.5
@@ -106,16 +106,43 @@ def compute(task: Task) -> dict:
     return {name: out[name] for name in NEEDS[task.reducer]}
 
 
+def twins(tasks: list[Task], pending: list[int]) -> dict[int, list[int]]:
+    """Chunks of ``pending`` (indices into ``tasks``) that another one's columns can serve:
+    {the chunk computed: the chunks reduced from its columns too}. Two chunks are twins when
+    they simulate the same runs (scenario, seeds, offset, backend) and every column one reads
+    is among the other's (``reproduce``'s ensemble and the sweep's 20 %/trust point are the
+    same 100 runs); ``rows``, which also computes the bound columns, has no twin."""
+    groups: dict[str, list[int]] = {}
+    for k in pending:
+        t = tasks[k]
+        if t.reducer in NEEDS:
+            text = json.dumps([t.scenario, t.seeds, t.offset, t.backend], sort_keys=True,
+                              default=repr)
+            groups.setdefault(text, []).append(k)
+    out: dict[int, list[int]] = {}
+    for members in groups.values():
+        for k in members:
+            if any(k in served for served in out.values()):
+                continue
+            served = [j for j in members if j != k and j not in out and
+                      not any(j in s for s in out.values()) and
+                      set(NEEDS[tasks[j].reducer]) <= set(NEEDS[tasks[k].reducer])]
+            if served:
+                out[k] = served
+    return out
+
+
 def as_frame(task: Task, columns: dict):
-    """The reduced table of a chunk's :func:`compute` result, made in the calling process
-    (pandas and ``analysis.metrics`` are imported here, never in a worker)."""
+    """The reduced table of a chunk's :func:`compute` result (or of a twin's, which holds the
+    columns it reads and more), made in the calling process (pandas and ``analysis.metrics``
+    are imported here, never in a worker)."""
     if task.reducer == "rows":
         return sim.frame_of(columns)
     import pandas as pd
 
     from . import metrics as m
 
-    rows = pd.DataFrame({name: a.reshape(-1) for name, a in columns.items()})
+    rows = pd.DataFrame({name: columns[name].reshape(-1) for name in NEEDS[task.reducer]})
     for name in ("run", "epoch"):
         rows[name] = rows[name].astype(np.int64)
     for name in ("honest", "cohort", "own_fix_attacked", "own_fix_suspect"):

@@ -5,12 +5,15 @@ of the number of workers; each chunk is computed by one pure function of (scenar
 offset, backend, reducer), so every executor produces the same numbers, and results are put
 back in run order whatever order chunks finish in. Workers receive seeds and plain
 configuration (the scenario as a dict), never GTSAM objects, and run ``analysis.chunks`` alone
-(no pandas); their columns become tables here. Chunks that finish are persisted
-by a :class:`ChunkStore` when one is given, so an interrupted sweep resumes where it stopped.
+(no pandas); their columns become tables here. Chunks that simulate the same runs are
+computed once and reduced for each (:func:`analysis.chunks.twins`). Chunks that finish are
+persisted by a :class:`ChunkStore` when one is given, so an interrupted sweep resumes where it
+stopped.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import multiprocessing
@@ -26,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import sim
 
-from .chunks import REDUCERS, Task, as_frame, compute, watch_parent
+from .chunks import REDUCERS, Task, as_frame, compute, twins, watch_parent
 from .io import OutputError, atomic_write
 
 if TYPE_CHECKING:  # pandas is imported where a table is made (analysis.chunks.as_frame)
@@ -212,6 +215,8 @@ class Runner:
                 pending.append(k)
         if progress is not None and done_runs:
             progress(done_runs, total)
+        served = twins(list(tasks), pending)  # each computed once, reduced for each
+        pending = [k for k in pending if not any(k in s for s in served.values())]
         ready = _Groups(groups, len(tasks), on_group, results)
         for k in range(len(tasks)):
             if results[k] is not None:
@@ -227,14 +232,21 @@ class Runner:
                 progress(done_runs, total)
             ready.done(k)
 
+        def deliver(k: int, columns: dict, lock=None) -> None:
+            """Chunk k's tables, and its twins', from its columns (reduced outside ``lock``)."""
+            frames = [(j, as_frame(tasks[j], columns)) for j in (k, *served.get(k, ()))]
+            with lock or contextlib.nullcontext():
+                for j, frame in frames:
+                    finish(j, frame)
+
         if self.executor == "serial" or not pending:
             self._side_jobs()
             ready.call()
             for k in pending:
-                finish(k, as_frame(tasks[k], compute(tasks[k])))
+                deliver(k, compute(tasks[k]))
                 ready.call()
         elif self.executor == "process":
-            self._run_process(tasks, pending, finish, ready)
+            self._run_process(tasks, pending, deliver, ready)
         else:
             from dask.distributed import as_completed
             futures = self._client.map(compute, [tasks[k] for k in pending], pure=False)
@@ -242,7 +254,7 @@ class Runner:
             self._side_jobs()
             for fut in as_completed(futures):
                 k = index[fut.key]
-                finish(k, as_frame(tasks[k], fut.result()))
+                deliver(k, fut.result())
                 ready.call()
         ready.call()
         return results  # type: ignore[return-value]
@@ -268,7 +280,7 @@ class Runner:
         for _ in range(workers):  # starts them (forked: from this thread, before any feeder)
             self._pool.submit(int)
 
-    def _run_process(self, tasks, pending, finish, ready: _Groups) -> None:
+    def _run_process(self, tasks, pending, deliver, ready: _Groups) -> None:
         """``jobs`` processes share the chunks: this one and jobs - 1 workers (:meth:`start`).
         The calling process computes too, so the work starts at once while spawned workers are
         still starting (spawning and importing numpy and the simulator takes about 0.15 s).
@@ -297,8 +309,7 @@ class Runner:
                     result = future.result()
                     nxt = take()  # the worker's next chunk goes out before this one is reduced
                     future = None if nxt is None else self._pool.submit(compute, tasks[nxt])
-                    with lock:
-                        finish(k, as_frame(tasks[k], result))
+                    deliver(k, result, lock)
                     k = nxt
             except BaseException as exc:  # re-raised in the calling thread below
                 with lock:
@@ -311,9 +322,7 @@ class Runner:
             self._side_jobs()
             while (k := take()) is not None:
                 ready.call()
-                result = as_frame(tasks[k], compute(tasks[k]))
-                with lock:
-                    finish(k, result)
+                deliver(k, compute(tasks[k]), lock)
             while any(t.is_alive() for t in feeders):  # groups that finish in the workers
                 ready.call()
                 ready.wait(0.05)

@@ -273,3 +273,35 @@ def test_a_command_starts_without_pandas():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("executor", ["serial", "process"])
+def test_chunks_of_the_same_runs_are_computed_once(executor, monkeypatch):
+    # reproduce's ensemble and the sweep's 20 %/trust point simulate the same runs: the
+    # ensemble's columns hold every column the final-epoch reduction reads
+    from analysis import chunks, executors
+
+    seeds = an.run_seeds(3, 4)
+    ens = make_tasks("ensemble", FAST, seeds, "batch", "ensemble", chunk_runs=2)
+    fin = make_tasks("0.2/trust", FAST, seeds, "batch", "final", chunk_runs=2)
+    other = make_tasks("x", FAST, an.run_seeds(4, 2), "batch", "final", chunk_runs=2)
+    cohort = make_tasks("cohort", FAST, seeds[:2], "batch", "cohort", chunk_runs=2)
+    rows = make_tasks("rows", FAST, seeds[:2], "batch", "rows", chunk_runs=2)
+    tasks = ens + fin + other + cohort + rows
+    assert chunks.twins(tasks, list(range(len(tasks)))) == {0: [2], 1: [3]}
+    # a final chunk computed alone is no twin of anything; nor are cohort and rows chunks
+    assert chunks.twins(fin + cohort + rows, [0, 1, 2, 3]) == {}
+    # the ensemble's twin on another backend is not the same runs
+    gtsam = make_tasks("0.2/trust", FAST, seeds[:2], "gtsam", "final", chunk_runs=2)
+    assert chunks.twins(ens[:1] + gtsam, [0, 1]) == {}
+    want = [chunks.as_frame(t, chunks.compute(t)) for t in tasks]
+    computed = []
+    if executor == "serial":  # a pool worker's calls are not seen here (nor can it pickle this)
+        real = executors.compute
+        monkeypatch.setattr(executors, "compute", lambda t: computed.append(t.tag) or real(t))
+    with Runner(executor, jobs=2) as runner:
+        got = runner.run(tasks)
+    for g, w in zip(got, want, strict=True):
+        pd.testing.assert_frame_equal(g, w, check_exact=True)
+    if executor == "serial":
+        assert sorted(computed) == ["cohort", "ensemble", "ensemble", "rows", "x"]
