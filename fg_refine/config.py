@@ -649,6 +649,11 @@ class JointConfig(_Validated):
         the node's prior, the link's offset estimate removed, both limits set at
         ``gate_false_alarm`` per check (fg_refine.trust.statistical_limits); a flagged sender
         gets no slot while flagged, and the step reports the flags.
+    platform_speed_mps : the platform's RMS speed per axis (m/s, >= 0; a platform spec: 1.73 is
+        a velocity spread evenly within the published platform's 3 m/s per axis, the speed
+        limit over sqrt(3), as the default's own-fix test takes for its witnesses; the
+        simulator passes its world's ``[motion] speed_clip_mps`` / sqrt(3)). The own-fix test
+        (fg_refine.joint, step 4) allows a manoeuvre that reverses it within a step.
     relays : False (preset ``joint``). True (a documented alternative; docs/methods.md,
         "Two-hop relays on the joint node"): each message also relays what its sender heard
         this epoch (each fix with its covariance and the range the sender measured to it), and
@@ -668,11 +673,13 @@ class JointConfig(_Validated):
     fix_correlation: str = "estimated"
     trust: bool = False
     relays: bool = False
+    platform_speed_mps: float = 3.0 / math.sqrt(3.0)
 
     def __post_init__(self) -> None:
         for name in ("accel_sigma_mps2", "speed_sigma_mps", "unreported_sigma_m", "huber_k",
                      "offset_prior_m"):
             v.real(f"JointConfig.{name}", getattr(self, name), low=0.0, low_open=True)
+        v.real("JointConfig.platform_speed_mps", self.platform_speed_mps, low=0.0)
         v.integer("JointConfig.slots", self.slots, low=1)
         v.integer("JointConfig.iterations", self.iterations, low=1)
         v.real("JointConfig.gate_false_alarm", self.gate_false_alarm, low=0.0,

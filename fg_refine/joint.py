@@ -35,7 +35,14 @@ never observed). P is the joint (10 (k + 1))^2 covariance. One epoch t:
    contradicts everything heard before (a liar's fresh lie, or a receiver that changed its
    error). A reported covariance more than REGIME_CHANGE away from the stream's last starts a
    new error (e's correlations dropped, P_ee = Sigma), here and in step 4.
-4. Own fix at t: the same update on block 0.
+4. Own fix at t: the same update on block 0, after the own-fix test. A fix whose innovation
+   is beyond the prediction and a manoeuvre of the platform (a velocity of
+   ``platform_speed_mps`` reversed within the step) jumped: its error e_0 becomes a spoofer's
+   offset b (restarted at N(0, S + nu nu^T), rho = 1, walking by sigma_a dt^2), the
+   receiver's own error joins the fix's noise, and the ranges hold the position while the
+   fixes still carry the motion; the suspicion closes when b's estimate is back within the
+   gate of 0 (:meth:`JointSwarm._own_fix`). A slow drift of the fix passes this test: the
+   velocity state takes it up.
 5. Ranges at t: d_ib = ||p_0 - p_b|| + o_b + n, n ~ N(0, sigma_ib^2), an iterated EKF over all
    of the epoch's ranges at once (``iterations`` relinearisations of the Gauss-Newton step on
    this epoch's cost, which for fixed weights converges to its MAP; tests/test_joint.py holds it
@@ -135,16 +142,21 @@ def predict(x, p, dt: float, sigma_a: float, rho, sigma):
     return x.reshape(b, d), pp.reshape(b, d, d)
 
 
-def fix_update(x, p, block, z, sigma, rows, gate: float = np.inf):
-    """Step 2 / 4: z (B, 3) = p + e + n of ``block`` (B,) ints, Cov(n) = EPS sigma, on ``rows``
-    (B,) bool. Returns (x, P, the rows whose innovation's chi-square exceeded ``gate``, which are
-    left as they were)."""
-    b = x.shape[0]
+def innovation(x, p, block, z, noise):
+    """The fix z (B, 3) = p + e + n of ``block`` (B,) ints, Cov(n) = ``noise`` (B, 3, 3): (P H^T
+    (B, D, 3), S = H P H^T + Cov(n) (B, 3, 3), nu = z - p - e (B, 3))."""
     cols = block[:, None] * BLOCK + np.arange(3)
-    ar = np.arange(b)[:, None]
+    ar = np.arange(x.shape[0])[:, None]
     ph = np.swapaxes(p[ar, :, cols] + p[ar, :, cols + 6], 1, 2)   # P H^T (B, D, 3)
-    s = ph[ar, cols] + ph[ar, cols + 6] + EPS * sigma               # H P H^T + R
-    y = z - x[ar, cols] - x[ar, cols + 6]
+    s = ph[ar, cols] + ph[ar, cols + 6] + noise                     # H P H^T + R
+    return ph, s, z - x[ar, cols] - x[ar, cols + 6]
+
+
+def fix_update(x, p, block, z, sigma, rows, gate: float = np.inf, noise=None):
+    """Step 2 / 4: z (B, 3) = p + e + n of ``block`` (B,) ints, Cov(n) = EPS sigma (or
+    ``noise``), on ``rows`` (B,) bool. Returns (x, P, the rows whose innovation's chi-square
+    exceeded ``gate``, which are left as they were)."""
+    ph, s, y = innovation(x, p, block, z, EPS * sigma if noise is None else noise)
     s_inv = np.linalg.inv(np.where(rows[:, None, None], s, np.eye(3)))
     chi2 = np.einsum("bi,bij,bj->b", y, s_inv, y)
     bad = rows & (chi2 > gate)
@@ -313,6 +325,8 @@ class JointSwarm:
         self._trust = TrustMemory(statistical_config(config.gate_false_alarm)) if config.trust \
             else None
         self._flags = PairStore(0.0)  # 1 for a pair flagged at its last check
+        #: whose own fix the node treats as a spoofer's (step 4's test)
+        self.suspect = np.zeros(b, dtype=bool)
 
     def _marginalise(self, rows, slot: int) -> None:
         """Slot ``slot`` of ``rows`` (B,) dropped: its rows and columns of P cleared."""
@@ -567,6 +581,49 @@ class JointSwarm:
         return out, both(np.full((b, c), -1), np.where(take, ids[ar, col_s], -1)), \
             both(flagged, np.zeros(take.shape, dtype=bool))
 
+    def _own_fix(self, fa, fpos, fcov, rho, dt: float):
+        """Step 4 with the own-fix test. A fix of the same regime jumps when its innovation
+        nu is beyond what the filter's prediction and a manoeuvre of the platform allow:
+        nu^T (S + M)^-1 nu > chi2_3(1 - gate_false_alarm), M = (2 v dt)^2 I, v =
+        ``platform_speed_mps`` (a velocity reversed within the step: the filter's Gaussian
+        acceleration, set to the motion's RMS, leaves such manoeuvres in its tails). A jump
+        opens suspicion, or restarts it: e_0 becomes b, a spoofer's offset, restarted at
+        N(0, S + nu nu^T) (the test's uncertainty and the innovation's size, so a false alarm
+        moves nothing and a jump is free to be taken up by b), uncorrelated with the rest.
+        While suspect, b has rho = 1 and walks by sigma_a dt^2 per epoch (step 1), and the
+        receiver's own error of each epoch that the offset cannot carry, (1 - rho^2) Sigma
+        with rho the stream's estimate, joins the fix's noise: z = p + b + w. So the fixes
+        still carry the motion and the ranges the position; a spoofer that lets go is a jump
+        back. Suspicion closes once a fix leaves b's estimate within the gate of 0 (b^T
+        P_bb^-1 b), and e_0 restarts as a new error. Returns (the rows whose fix started a
+        new regime, those whose fix jumped)."""
+        own = np.zeros(self.b, dtype=int)
+        regime = self._new_regime(fa, own, fcov) & ~self.suspect
+        self._restart_error(regime, 0, fcov)
+        noise = EPS * fcov + np.where(self.suspect[:, None, None],
+                                      (1.0 - rho**2)[:, None, None] * fcov, 0.0)
+        _, s, nu = innovation(self.x, self.p, own, fpos, noise)
+        m = (2.0 * self.config.platform_speed_mps * dt) ** 2 * np.eye(3)
+        chi2 = np.einsum("bi,bij,bj->b", nu, np.linalg.inv(s + m), nu)
+        jumped = fa & ~regime & (chi2 > self._gate)
+        if jumped.any():
+            self._reset(jumped, slice(6, 9), s + nu[:, :, None] * nu[:, None, :])
+            self.suspect |= jumped
+        self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa & ~self.suspect)
+        self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa & self.suspect,
+                                       noise=noise)
+        self.sigma[fa, 0] = fcov[fa]
+        self._seen[fa, 0] = True
+        rows = fa & self.suspect & ~jumped
+        if rows.any():
+            b, p_bb = self.x[rows, 6:9], self.p[rows, 6:9, 6:9]
+            chi2 = np.full(self.b, np.inf)
+            chi2[rows] = np.einsum("bi,bij,bj->b", b, np.linalg.inv(p_bb), b)
+            closed = rows & (chi2 <= self._gate)
+            self._restart_error(closed, 0, fcov)
+            self.suspect &= ~closed
+        return regime, jumped
+
     def step(self, fix_available, fix_position, fix_covariance, cand: Candidates,
              now: float | None = None) -> SwarmStep:
         """One epoch for every row (the module docstring): the fix of this epoch (rows without
@@ -587,14 +644,13 @@ class JointSwarm:
         fpos = np.where(fa[:, None], fpos, 0.0)
         fcov = np.where(np.isnan(fcov).any(axis=(1, 2))[:, None, None] | ~fa[:, None, None],
                         cfg.unreported_sigma_m**2 * np.eye(3), fcov)
-        self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2,
-                                 self._correlations(dt), self.sigma)
-        own = np.zeros(b, dtype=int)
-        regime = self._new_regime(fa, own, fcov)
-        self._restart_error(regime, 0, fcov)
-        self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa)
-        self.sigma[fa, 0] = fcov[fa]
-        self._seen[fa, 0] = True
+        rho = self._correlations(dt)
+        own_rho = rho[:, 0].copy()
+        rho[self.suspect, 0] = 1.0  # a suspect fix's error is the spoofer's offset
+        self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2, rho, self.sigma)
+        walk = np.flatnonzero(self.suspect)
+        self.p[walk, 6:9, 6:9] += (cfg.accel_sigma_mps2 * dt**2) ** 2 * np.eye(3)
+        regime, suspected = self._own_fix(fa, fpos, fcov, own_rho, dt)
         prior_pos, prior_cov = self.x[:, :3].copy(), _psd(self.p[:, :3, :3])
         fresh, flagged = self._check(cand, prior_pos, prior_cov)
         if cfg.relays:
@@ -608,7 +664,7 @@ class JointSwarm:
             else np.zeros_like(slot_of)
         fixed, z, restarted, jumped = self._neighbour_fixes(slot_of, opened, position, cov,
                                                             has_fix)
-        restarted[:, 0], fixed[:, 0], z[:, 0] = regime, fa, fpos
+        restarted[:, 0], fixed[:, 0], z[:, 0] = regime | suspected, fa, fpos
         self._observe(fixed, z, restarted, dt)
         # a neighbour whose fix just contradicted its past gives no range this epoch
         heard = (slot_of >= 0) & (ids >= 0) & ~jumped & (blk_a >= 0)
@@ -622,7 +678,8 @@ class JointSwarm:
     def _result(self, prior_pos, prior_cov, fix_available, ids, weight, used, checked,
                 flagged) -> SwarmStep:
         """The epoch as a node's SwarmStep: the selected are never flagged (trust keeps the
-        flagged out of the slots); checked and checked_flagged are trust's; no own-fix test."""
+        flagged out of the slots); checked and checked_flagged are trust's; own_fix_suspect
+        step 4's."""
         b, k = self.b, self.k
         mode = np.where(fix_available, MODE_CODES["fix"], MODE_CODES["loss"])
         n_used = used.sum(axis=1)
@@ -630,4 +687,4 @@ class JointSwarm:
                          prior_cov, ids, np.where(used, weight, 0.0),
                          np.zeros((b, k), dtype=bool), used, n_used,
                          np.where(n_used > 0, self.config.iterations, 0), np.ones(b, dtype=bool),
-                         np.zeros(b), checked, flagged, np.zeros(b, dtype=bool))
+                         np.zeros(b), checked, flagged, self.suspect.copy())

@@ -545,7 +545,7 @@ class _Estimator:
                                     "preset")
             config = scenario.refine.joint_config(accel,
                                                   scenario.motion.init_speed_sigma_mps,
-                                                  scenario.links)
+                                                  scenario.links, scenario.motion.speed_clip_mps)
             self.nodes = fr.JointSwarm(config, initial, initial_cov, id_space=sw.n,
                                        default_dt_s=scenario.world.dt_s)
             self.with_covariance = True

@@ -375,15 +375,19 @@ def _centralized_config(self, accel_sigma_mps2: float, speed_sigma_mps: float,
                                 view=CENTRALIZED_VIEW[self.preset])
 
 
-def _joint_config(self, accel_sigma_mps2: float, speed_sigma_mps: float, links: Links):
+def _joint_config(self, accel_sigma_mps2: float, speed_sigma_mps: float, links: Links,
+                  speed_limit_mps: float = 3.0):
     """The joint node's models (fg_refine.JointConfig) for preset ``joint``: the platform's
     motion (sim.run derives sigma_a from the world, as for the centre), the world's spread of
-    initial speeds, the [links] budget as its slots. It reads none of the world's sensor-error
-    parameters: each fix stream's correlation is estimated online."""
+    initial speeds, the [links] budget as its slots, and the platform's RMS speed from its
+    per-axis speed limit (a velocity spread evenly within it: the limit over sqrt(3)). It
+    reads none of the world's sensor-error parameters: each fix stream's correlation is
+    estimated online."""
     import fg_refine as fr
 
     return fr.JointConfig(accel_sigma_mps2=accel_sigma_mps2, speed_sigma_mps=speed_sigma_mps,
-                          slots=links.max_neighbours)
+                          slots=links.max_neighbours,
+                          platform_speed_mps=speed_limit_mps / math.sqrt(3.0))
 
 
 def _node_config(self, links: Links, dt_s: float):

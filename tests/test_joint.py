@@ -412,6 +412,64 @@ def test_the_joint_covariance_stays_symmetric_positive_definite(seed, slots, rel
     assert np.linalg.eigvalsh(node.p).min() > 0.0
 
 
+def _jumped_own_fix(cfg, jump=(30.0, 0.0, 0.0), start=8, end=15, epochs=22):
+    """Row 0 ranges row 1 (static, 8.5 m apart) each epoch; row 0's fixes are offset by
+    ``jump`` from epoch ``start`` to ``end`` - 1. Returns every step."""
+    truth = np.array([[0.0, 0.0, 10.0], [8.0, 3.0, 10.0]])
+    rng = np.random.default_rng(11)
+    cov = np.eye(3) * 4.0
+    node = fr.JointSwarm(cfg, truth + rng.normal(size=(2, 3)), np.stack([cov, cov]), 2)
+    steps = []
+    for t in range(epochs):
+        fixes = truth + rng.normal(size=(2, 3)) * 2.0
+        if start <= t < end:
+            fixes[0] += jump
+        cand = Candidates(np.array([[1], [-1]]), np.array([[fixes[1]], [[0.0, 0.0, 0.0]]]),
+                          np.array([[np.linalg.norm(truth[0] - truth[1])
+                                     + rng.normal() * 0.1], [0.0]]),
+                          np.array([[0.1], [1.0]]), np.array([[0.6], [0.0]]),
+                          np.zeros((2, 1)), np.array([[cov], [np.eye(3)]]))
+        steps.append(node.step([True, True], fixes, np.stack([cov, cov]), cand, now=float(t)))
+    return truth, steps
+
+
+def test_a_jumped_own_fix_is_suspect_its_offset_taken_up_and_the_suspicion_closes():
+    """A 30 m jump of the own fix opens suspicion at once; while the fix stays offset, the
+    offset state carries it and the node stays near the truth (a node whose test cannot fire,
+    a platform faster than any jump, follows the fix); the honest fix closes it again. The
+    neighbour is never suspect."""
+    truth, steps = _jumped_own_fix(fr.JointConfig(slots=2))
+    suspect = np.array([s.own_fix_suspect for s in steps])
+    err = np.array([np.linalg.norm(s.position[0] - truth[0]) for s in steps])
+    assert not suspect[:8, 0].any() and suspect[8:15, 0].all()
+    assert not suspect[18:, 0].any()  # closed within three epochs of the honest fix's return
+    assert not suspect[:, 1].any()
+    assert err[8:15].max() < 6.0
+    _, blind = _jumped_own_fix(fr.JointConfig(slots=2, platform_speed_mps=1e3))
+    assert not any(s.own_fix_suspect.any() for s in blind)
+    assert np.linalg.norm(blind[14].position[0] - truth[0]) > 15.0
+
+
+def test_a_manoeuvre_the_platform_can_make_raises_no_alarm():
+    """Accurate fixes of a UAV that reverses its 1.5 m/s along x: the innovation at the
+    reversal (3 m, against a prediction good to centimetres) is a manoeuvre of a platform of
+    1.73 m/s RMS speed, not a spoofer; a platform that cannot move calls it one."""
+    fix_cov = np.eye(3) * 0.01
+    for speed, alarm in ((3.0 / np.sqrt(3.0), False), (0.0, True)):
+        cfg = fr.JointConfig(slots=1, fix_correlation="white", platform_speed_mps=speed)
+        node = fr.JointSwarm(cfg, np.zeros((1, 3)), fix_cov[None], id_space=1)
+        empty = _cand([[-1]], np.zeros(3), np.eye(3), [0.0])
+        x, v, raised = np.zeros(3), np.array([1.5, 0.0, 0.0]), []
+        for t in range(14):
+            if t == 10:
+                v = -v
+            x = x + v
+            step = node.step([True], x[None], fix_cov[None], empty, now=float(t))
+            raised.append(bool(step.own_fix_suspect[0]))
+        assert not any(raised[:10])
+        assert raised[10] is alarm
+
+
 def test_joint_preset_beats_the_fix_consistently_in_the_published_world():
     s = sim.Scenario().with_(refine={"preset": "joint"}, adversary={"fraction": 0.0})
     out = sim.run_many_arrays(s, list(range(6)), columns=["refined_err", "local_err",
@@ -419,6 +477,10 @@ def test_joint_preset_beats_the_fix_consistently_in_the_published_world():
     post = slice(10, None)
     assert np.nanmean(out["refined_err"][:, post]) < 0.75 * np.nanmean(out["local_err"][:, post])
     assert 2.0 < np.nanmean(out["refined_nees"][:, post]) < 4.5
+    # the own-fix test's false alarms on honest fixes (measured: 0.02 % of UAV-epochs)
+    rows = sim.run_many_arrays(s, list(range(6)), columns=["own_fix_suspect"],
+                               cramer_rao=False)
+    assert rows["own_fix_suspect"].mean() < 5e-3
 
 
 def test_joint_bad_input():
@@ -434,6 +496,8 @@ def test_joint_bad_input():
         fr.JointSwarm(fr.JointConfig(relays=True), np.zeros((1, 3)), np.eye(3)[None], 2)
     with pytest.raises(fr.FgRefineError, match="relays"):
         fr.JointConfig(relays=1)
+    with pytest.raises(fr.FgRefineError, match="platform_speed_mps"):
+        fr.JointConfig(platform_speed_mps=-1.0)
     node = fr.JointSwarm(None, np.zeros((1, 3)), np.eye(3)[None], 2)
     empty = _cand([[-1]], np.zeros(3), np.eye(3), [0.0])
     node.step([False], np.zeros((1, 3)), np.eye(3)[None], empty, now=5.0)
