@@ -49,14 +49,15 @@ A slow drift of the fix (a spoofer's) has no second difference and does not move
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from .integrity import chi2_quantile
 
-__all__ = ["FixCorrelation", "CHI2_3_MEDIAN", "CONFIDENCE", "MEMORY",
-           "MEDIAN_LOWER_QUANTILE", "median_lower_quantile", "rho_from_g"]
+__all__ = ["FixCorrelation", "CHI2_3_MEDIAN", "CONFIDENCE", "MEMORY",  # noqa: F822
+           "MEDIAN_LOWER_QUANTILE", "median_lower_quantile", "rho_from_g"]  # (module __getattr__)
 
 #: The median of a chi-square variable with 3 degrees of freedom (regularised gamma P(3/2, x/2)
 #: = 1/2; tests/test_fixerror.py checks it against fg_refine.integrity's chi-square CDF).
@@ -93,8 +94,20 @@ def median_lower_quantile(n: int, alpha: float = CONFIDENCE) -> float:
                   + _order_statistic_quantile(n, n // 2 + 1, alpha))
 
 
-#: c_n for n = 1 .. MEMORY samples (index n - 1), at CONFIDENCE.
-MEDIAN_LOWER_QUANTILE = np.array([median_lower_quantile(n) for n in range(1, MEMORY + 1)])
+@functools.cache
+def _median_lower_quantiles() -> np.ndarray:
+    """MEDIAN_LOWER_QUANTILE, computed on first use (about 20 ms of bisections, which a command
+    that runs no fix-error filter, such as ``fg-refine reproduce``, does not pay)."""
+    out = np.array([median_lower_quantile(n) for n in range(1, MEMORY + 1)])
+    out.flags.writeable = False
+    return out
+
+
+def __getattr__(name: str):
+    # MEDIAN_LOWER_QUANTILE: c_n for n = 1 .. MEMORY samples (index n - 1), at CONFIDENCE
+    if name == "MEDIAN_LOWER_QUANTILE":
+        return _median_lower_quantiles()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def rho_from_g(g: np.ndarray) -> np.ndarray:
@@ -141,7 +154,7 @@ class FixCorrelation:
             self._count[rows] += 1
             self._dt[rows] = dt_s
             n = np.minimum(self._count[rows], MEMORY)
-            g = np.nanmedian(self._samples[rows], axis=1) / MEDIAN_LOWER_QUANTILE[n - 1]
+            g = np.nanmedian(self._samples[rows], axis=1) / _median_lower_quantiles()[n - 1]
             floor = np.nanmedian(self._motion[rows], axis=1) / 3.0
             self.rho1[rows] = rho_from_g(np.maximum(g, floor))
         self._last[1] = np.where(avail[:, None], self._last[0], np.nan)
