@@ -55,6 +55,11 @@ COMPARE_METRICS = {
     "attack_50pct_m": "the same with 50 % attackers",
     "attack_40pct_ratio": "40 % over 0 %",
     "attack_50pct_ratio": "50 % over 0 %",
+    "attack_40pct_unheard_m": "40 % of UAVs that nobody hears ([adversary] unheard: the liars' "
+                              "information lost, without their lies)",
+    "attack_50pct_unheard_m": "the same at 50 %",
+    "attack_40pct_over_unheard": "40 % attackers over 40 % unheard: what the lies add",
+    "attack_50pct_over_unheard": "the same at 50 %",
     "own_fix_victim_final_m": "own fix spoofed (gnss-drift, 30 % victims): victims' final error",
     "own_fix_victim_fix_final_m": "the same: the victims' spoofed fix's final error",
     "own_fix_honest_final_m": "the same: the other honest UAVs' final error",
@@ -68,7 +73,8 @@ OWN_FIX_ATTACK, OWN_FIX_FRACTION = "gnss-drift", 0.3
 
 def _variant_plans(scenario: sim.Scenario, runs: int, seed: int, attack: str) -> list[_Plan]:
     """The work behind one column: the ensemble's tidy rows, the cold-start cohort, the sweep
-    at 0 / 40 / 50 % of ``attack`` and the own-fix block (OWN_FIX_ATTACK at OWN_FIX_FRACTION)."""
+    at 0 / 40 / 50 % of ``attack``, the own-fix block (OWN_FIX_ATTACK at OWN_FIX_FRACTION) and
+    the same attackers unheard at 40 / 50 % (the trust arm)."""
     attacked = scenario.with_(adversary={"attack": attack})
     rows = _Plan("rows", [("rows", scenario)], run_seeds(seed, runs), "rows",
                  lambda parts: parts["rows"])
@@ -77,11 +83,14 @@ def _variant_plans(scenario: sim.Scenario, runs: int, seed: int, attack: str) ->
     own_fix = _Plan("own_fix", [("own_fix", own)], run_seeds(seed, runs), "own_fix",
                     lambda parts: own_fix_measures(parts["own_fix"], w.n_uavs, w.epochs,
                                                    fx.cold_epochs)[0])
+    unheard = _sweep_plan(attacked.with_(adversary={"unheard": True}), runs, seed, [0.4, 0.5],
+                          arms=("trust",))
     return [rows, _cold_start_plan(scenario, runs, seed),
-            _sweep_plan(attacked, runs, seed, [0.0, 0.4, 0.5]), own_fix]
+            _sweep_plan(attacked, runs, seed, [0.0, 0.4, 0.5]), own_fix, unheard]
 
 
-def _variant_measures(rows: pd.DataFrame, cohort, sweep_result, own_fix) -> dict[str, float]:
+def _variant_measures(rows: pd.DataFrame, cohort, sweep_result, own_fix,
+                      unheard_result) -> dict[str, float]:
     per = m.honest_epoch_means(rows).groupby("epoch")[["local_err", "refined_err"]].mean()
     cold, post = per.loc[:9], per.loc[10:]
     anees = m.anees_by_epoch(rows)
@@ -92,6 +101,7 @@ def _variant_measures(rows: pd.DataFrame, cohort, sweep_result, own_fix) -> dict
     coh = cohort.summary.set_index("metric")
     sweep = sweep_result.table
     trust = sweep[sweep["arm"] == "trust"].set_index("fraction")["mean"]
+    alone = unheard_result.table.set_index("fraction")["mean"]
     return {
         "ensemble_cold_local_m": cold["local_err"].mean(),
         "ensemble_cold_refined_m": cold["refined_err"].mean(),
@@ -118,6 +128,10 @@ def _variant_measures(rows: pd.DataFrame, cohort, sweep_result, own_fix) -> dict
         "attack_50pct_m": trust.loc[0.5],
         "attack_40pct_ratio": trust.loc[0.4] / trust.loc[0.0],
         "attack_50pct_ratio": trust.loc[0.5] / trust.loc[0.0],
+        "attack_40pct_unheard_m": alone.loc[0.4],
+        "attack_50pct_unheard_m": alone.loc[0.5],
+        "attack_40pct_over_unheard": trust.loc[0.4] / alone.loc[0.4],
+        "attack_50pct_over_unheard": trust.loc[0.5] / alone.loc[0.5],
         **{f"own_fix_{k}": own_fix[k] for k in ("victim_final_m", "victim_fix_final_m",
                                                 "honest_final_m", "detected_pct",
                                                 "false_alarm_pct")},
@@ -137,8 +151,9 @@ def compare(variants: Mapping[str, sim.Scenario], runs: int = 100, seed: int = 0
     plans = [plan for scenario in variants.values()
              for plan in _variant_plans(scenario, runs, seed, attack)]
     results = _execute(plans, options, progress)
+    per = len(results) // len(variants)
     for k, name in enumerate(variants):
-        values = _variant_measures(*results[4 * k:4 * k + 4])
+        values = _variant_measures(*results[per * k:per * (k + 1)])
         table[name] = [float(values[key]) if np.isfinite(values[key]) else np.nan
                        for key in COMPARE_METRICS]
     return table

@@ -367,11 +367,13 @@ def _arms(scenario: sim.Scenario) -> tuple[str, ...]:
     return ARMS[:1] if scenario.refine.preset in sim.NODELESS_PRESETS else ARMS
 
 
-def _sweep_plan(scenario, runs, seed, fractions) -> _Plan:
+def _sweep_plan(scenario, runs, seed, fractions, arms: Sequence[str] | None = None) -> _Plan:
+    """The sweep's work: every fraction on every arm (``arms``: those of :func:`_arms`, or the
+    named subset)."""
     scenario = _base(scenario)
     fracs = _fractions(fractions)
     seeds = run_seeds(seed, runs)
-    arms = _arms(scenario)
+    arms = _arms(scenario) if arms is None else tuple(a for a in _arms(scenario) if a in arms)
     parts = [(f"{f!r}/{arm}", scenario.with_(adversary={"fraction": f}).with_trust(
                   arm == "trust"))
              for f in fracs for arm in arms]

@@ -323,10 +323,14 @@ class SimWorld:
                 fix_pos, fix_cov, available, broadcast_pos, broadcast_cov)
         run_of, i, j, dist, sig, noisy = self._ranges(t)
         spoof_pos, spoof_cov, has_cov, bounds = self._attack(t, run_of, j, noisy)
-        n_heard = np.bincount(run_of * self.n + i, minlength=self.r_count * self.n).reshape(
-            self.r_count, self.n)
+        # the yardstick [adversary] unheard: nobody hears the liars (their pairs are drawn as
+        # always, so the honest pairs' draws are those of the heard world, and then dropped)
+        audible = ~self.malicious[run_of, j] if self.scenario.adversary.unheard \
+            else np.ones(run_of.shape, dtype=bool)
+        n_heard = np.bincount((run_of * self.n + i)[audible],
+                              minlength=self.r_count * self.n).reshape(self.r_count, self.n)
         q, arrived = self._quality(run_of, i, j, dist, bounds)
-        keep = arrived & ~self.malicious[run_of, i]
+        keep = arrived & ~self.malicious[run_of, i] & audible
         run_of, i, j, dist, sig, noisy, q = (x[keep] for x in (run_of, i, j, dist, sig, noisy, q))
         bad = self.malicious[run_of, j]
         rep_pos = np.where(bad[:, None], spoof_pos[run_of, j], broadcast_pos[run_of, j])

@@ -591,6 +591,8 @@ class _Estimator:
                                    cand, now=ep.now, velocity=ep.measured_vel,
                                    velocity_cov=vel_cov)
         bad = self.sw.malicious  # their claimed fixes are what they broadcast
+        if self.sw.scenario.adversary.unheard:
+            bad = np.zeros_like(bad)
         available = ep.available | bad
         fix_pos = np.where(bad[..., None], ep.lie_pos, ep.fix_pos)
         fix_cov = np.where(bad[..., None, None], ep.lie_cov, ep.fix_cov)

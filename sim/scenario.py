@@ -266,11 +266,17 @@ class Adversary(_Section):
     (one of ATTACKS; each model and the parameters it reads are documented in sim/adversary.py).
     ``spoofing`` (published): each epoch each broadcasts truth + U(-spoof_box_m, spoof_box_m) per
     axis (a fresh draw) and no covariance. The attacks of OWN_FIX_ATTACKS spoof or jam the own
-    fixes of round(fraction * n_uavs) honest victims instead (``drift_mps``, ``jump_m``)."""
+    fixes of round(fraction * n_uavs) honest victims instead (``drift_mps``, ``jump_m``).
+    ``unheard`` (a yardstick, not an attack): nobody hears or ranges the malicious UAVs, and the
+    centralized presets get none of their fixes, so the honest UAVs run as if the liars were not
+    there (the loss of the liars' information without their lies; ``fg-refine compare``'s
+    ``attack_*_unheard`` rows)."""
 
     def _more(self) -> None:
         _check(self.attack in ATTACKS, "adversary.attack", self.attack,
                "one of " + ", ".join(ATTACKS))
+        _check(isinstance(self.unheard, bool), "adversary.unheard", self.unheard,
+               "true or false")
 
     fraction: float = 0.2
     attack: str = "spoofing"
@@ -284,6 +290,7 @@ class Adversary(_Section):
     report_sigma_m: float = 1.0
     drift_mps: float = 1.0
     jump_m: float = 30.0
+    unheard: bool = False
 
 
 #: Node options that a scenario sets in [links] (and the epoch length, from [world]).

@@ -155,3 +155,28 @@ def test_draws_made_at_the_start_give_the_epoch_by_epoch_broadcasts(attack):
         assert (cov is None) == (all_cov is None)
         if cov is not None:
             assert (cov == all_cov[t]).all()
+
+
+@pytest.mark.parametrize("preset", ["paper", "default", "joint", "centralized"])
+def test_unheard_liars_are_neither_heard_nor_ranged_and_their_lies_change_nothing(preset):
+    # [adversary] unheard, the yardstick of compare's attack_*_unheard rows: a second path to
+    # "as if the liars were not there" is that what they would say cannot matter (lies 20 m or
+    # 10 km off give the same bits), while the same lies heard do matter
+    def run(box, unheard):
+        sc = sim.Scenario.paper().with_(refine={"preset": preset}, world={"epochs": 6},
+                                        adversary={"fraction": 0.5, "unheard": unheard,
+                                                   "spoof_box_m": box})
+        return sim.run_many_arrays(sc, [3, 4], columns=("refined_err", "n_neighbours",
+                                                        "n_selected_malicious", "honest"),
+                                   cramer_rao=False)
+
+    near, far = run(20.0, True), run(1e4, True)
+    np.testing.assert_array_equal(near["refined_err"], far["refined_err"])
+    assert np.nansum(near["n_selected_malicious"]) == 0
+    heard = run(20.0, False)
+    assert not np.array_equal(heard["refined_err"], near["refined_err"], equal_nan=True)
+    # nobody counts a liar among the UAVs heard
+    assert (near["n_neighbours"] <= heard["n_neighbours"]).all()
+    assert (near["n_neighbours"] < heard["n_neighbours"]).any()
+    with pytest.raises(sim.ScenarioError, match="adversary.unheard"):
+        sim.Scenario.paper().with_(adversary={"unheard": 1})

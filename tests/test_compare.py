@@ -44,6 +44,12 @@ def test_compare_equals_the_experiments_run_one_by_one():
         sweep = malicious_sweep(scenario, 3, 4, [0.0, 0.4, 0.5]).table
         trust = sweep[sweep.arm == "trust"].set_index("fraction")["mean"]
         assert t.loc["attack_40pct_ratio", name] == pytest.approx(trust[0.4] / trust[0.0])
+        # the unheard yardstick: the same sweep with nobody hearing the attackers
+        alone = malicious_sweep(scenario.with_(adversary={"unheard": True}), 3, 4,
+                                [0.5]).table
+        alone = alone[alone.arm == "trust"].set_index("fraction")["mean"]
+        assert t.loc["attack_50pct_unheard_m", name] == pytest.approx(alone[0.5], rel=1e-12)
+        assert t.loc["attack_50pct_over_unheard", name] == pytest.approx(trust[0.5] / alone[0.5])
     # the default beats the paper where the issue says it must, even on three runs
     assert t.loc["anees_post", "default"] < t.loc["anees_post", "paper"]
 
