@@ -280,6 +280,7 @@ class Adversary(_Section):
 
     fraction: float = 0.2
     attack: str = "spoofing"
+    unheard: bool = False
     spoof_box_m: float = 20.0
     claimed_sigma_m: float = 0.05
     range_bias_m: float = 5.0
@@ -290,7 +291,6 @@ class Adversary(_Section):
     report_sigma_m: float = 1.0
     drift_mps: float = 1.0
     jump_m: float = 30.0
-    unheard: bool = False
 
 
 #: Node options that a scenario sets in [links] (and the epoch length, from [world]).
