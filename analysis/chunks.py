@@ -120,15 +120,16 @@ def twins(tasks: list[Task], pending: list[int]) -> dict[int, list[int]]:
                               default=repr)
             groups.setdefault(text, []).append(k)
     out: dict[int, list[int]] = {}
+    taken: set[int] = set()  # computed for another, or computing for others
     for members in groups.values():
         for k in members:
-            if any(k in served for served in out.values()):
+            if k in taken:
                 continue
-            served = [j for j in members if j != k and j not in out and
-                      not any(j in s for s in out.values()) and
+            served = [j for j in members if j != k and j not in taken and
                       set(NEEDS[tasks[j].reducer]) <= set(NEEDS[tasks[k].reducer])]
             if served:
                 out[k] = served
+                taken.update(served, (k,))
     return out
 
 
