@@ -581,6 +581,20 @@ class JointSwarm:
         return out, both(np.full((b, c), -1), np.where(take, ids[ar, col_s], -1)), \
             both(flagged, np.zeros(take.shape, dtype=bool))
 
+    def _predict(self, dt: float) -> np.ndarray:
+        """Step 1 for every block; where the own fix is suspect its error is the spoofer's
+        offset b (step 4): rho = 1 and a walk of sigma_a dt^2 per epoch. Returns each row's own
+        fix stream's estimated rho over dt (the receiver's own error, which a suspect fix's
+        noise carries)."""
+        sigma_a = self.config.accel_sigma_mps2
+        rho = self._correlations(dt)
+        own_rho = rho[:, 0].copy()
+        rho[self.suspect, 0] = 1.0
+        self.x, self.p = predict(self.x, self.p, dt, sigma_a, rho, self.sigma)
+        walk = np.flatnonzero(self.suspect)
+        self.p[walk, 6:9, 6:9] += (sigma_a * dt**2) ** 2 * np.eye(3)
+        return own_rho
+
     def _own_fix(self, fa, fpos, fcov, rho, dt: float):
         """Step 4 with the own-fix test. A fix of the same regime jumps when its innovation
         nu is beyond what the filter's prediction and a manoeuvre of the platform allow:
@@ -590,7 +604,7 @@ class JointSwarm:
         opens suspicion, or restarts it: e_0 becomes b, a spoofer's offset, restarted at
         N(0, S + nu nu^T) (the test's uncertainty and the innovation's size, so a false alarm
         moves nothing and a jump is free to be taken up by b), uncorrelated with the rest.
-        While suspect, b has rho = 1 and walks by sigma_a dt^2 per epoch (step 1), and the
+        While suspect, b has rho = 1 and walks by sigma_a dt^2 per epoch (:meth:`_predict`), and the
         receiver's own error of each epoch that the offset cannot carry, (1 - rho^2) Sigma
         with rho the stream's estimate, joins the fix's noise: z = p + b + w. So the fixes
         still carry the motion and the ranges the position; a spoofer that lets go is a jump
@@ -644,13 +658,7 @@ class JointSwarm:
         fpos = np.where(fa[:, None], fpos, 0.0)
         fcov = np.where(np.isnan(fcov).any(axis=(1, 2))[:, None, None] | ~fa[:, None, None],
                         cfg.unreported_sigma_m**2 * np.eye(3), fcov)
-        rho = self._correlations(dt)
-        own_rho = rho[:, 0].copy()
-        rho[self.suspect, 0] = 1.0  # a suspect fix's error is the spoofer's offset
-        self.x, self.p = predict(self.x, self.p, dt, cfg.accel_sigma_mps2, rho, self.sigma)
-        walk = np.flatnonzero(self.suspect)
-        self.p[walk, 6:9, 6:9] += (cfg.accel_sigma_mps2 * dt**2) ** 2 * np.eye(3)
-        regime, suspected = self._own_fix(fa, fpos, fcov, own_rho, dt)
+        regime, suspected = self._own_fix(fa, fpos, fcov, self._predict(dt), dt)
         prior_pos, prior_cov = self.x[:, :3].copy(), _psd(self.p[:, :3, :3])
         fresh, flagged = self._check(cand, prior_pos, prior_cov)
         if cfg.relays:

@@ -325,12 +325,14 @@ class SimWorld:
         spoof_pos, spoof_cov, has_cov, bounds = self._attack(t, run_of, j, noisy)
         # the yardstick [adversary] unheard: nobody hears the liars (their pairs are drawn as
         # always, so the honest pairs' draws are those of the heard world, and then dropped)
-        audible = ~self.malicious[run_of, j] if self.scenario.adversary.unheard \
-            else np.ones(run_of.shape, dtype=bool)
-        n_heard = np.bincount((run_of * self.n + i)[audible],
+        audible = ~self.malicious[run_of, j] if self.scenario.adversary.unheard else None
+        hearer = run_of * self.n + i
+        n_heard = np.bincount(hearer if audible is None else hearer[audible],
                               minlength=self.r_count * self.n).reshape(self.r_count, self.n)
         q, arrived = self._quality(run_of, i, j, dist, bounds)
-        keep = arrived & ~self.malicious[run_of, i] & audible
+        keep = arrived & ~self.malicious[run_of, i]
+        if audible is not None:
+            keep &= audible
         run_of, i, j, dist, sig, noisy, q = (x[keep] for x in (run_of, i, j, dist, sig, noisy, q))
         bad = self.malicious[run_of, j]
         rep_pos = np.where(bad[:, None], spoof_pos[run_of, j], broadcast_pos[run_of, j])
