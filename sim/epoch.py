@@ -26,14 +26,19 @@ from .world import (
     reflect,
 )
 
-__all__ = ["SimWorld", "Epoch", "Messages", "cov_diag", "motion_rms_mps", "MOTION_STAT_RUNS"]
+__all__ = ["SimWorld", "Epoch", "Messages", "cov_diag", "motion_rms_mps", "motion_stat_runs",
+           "MOTION_STAT_RUNS", "MOTION_STAT_TRACKS"]
 
 #: The most bytes of attack draws made at a chunk's start (beyond: drawn epoch by epoch).
 ATTACK_NOISE_BYTES = 64 * 2**20
 
 #: Runs of truth motion behind :func:`motion_rms_mps`, on seeds of their own (drawn from
-#: MOTION_STAT_ENTROPY, apart from every experiment's run_seeds).
+#: MOTION_STAT_ENTROPY, apart from every experiment's run_seeds): at most MOTION_STAT_RUNS, and
+#: only as many as hold MOTION_STAT_TRACKS UAV tracks (the published 10 UAVs: all 200). A UAV's
+#: motion is independent of the others', so a bigger swarm needs fewer runs for the same sample;
+#: 200 runs of 10,000 UAVs had cost 30 s and 12 GB (docs/benchmarks.md).
 MOTION_STAT_RUNS = 200
+MOTION_STAT_TRACKS = 2000
 MOTION_STAT_ENTROPY = 0x6D6F74696F6E
 
 
@@ -382,18 +387,26 @@ def motion_rms_mps(scenario: Scenario, world=None) -> float:
     to the next: the second moment of the platform's real motion, its walls and speed limit
     included, which the N(0, accel_sigma_mps^2) of the motion section alone understates.
 
-    Simulated worlds: over MOTION_STAT_RUNS runs of the truth motion alone, on seeds no
-    experiment uses (a property of the world model, not of any estimate). A recorded world
+    Simulated worlds: over :func:`motion_stat_runs` runs of the truth motion alone, on seeds
+    no experiment uses (a property of the world model, not of any estimate). A recorded world
     (sim.realdata): over its own truth."""
     if world is not None:
         return _rms_change(np.asarray(world.truth, dtype=float), scenario.world.dt_s)
     return _simulated_motion_rms(scenario.world, scenario.motion)
 
 
+def motion_stat_runs(n_uavs: int) -> int:
+    """Runs behind a simulated world's motion_rms_mps: ceil(MOTION_STAT_TRACKS / n_uavs), at
+    most MOTION_STAT_RUNS (the first of the same seeds, so a swarm of 10 or fewer UAVs uses all
+    of them)."""
+    return max(1, min(MOTION_STAT_RUNS, -(-MOTION_STAT_TRACKS // max(1, n_uavs))))
+
+
 @functools.lru_cache(maxsize=32)
 def _simulated_motion_rms(world, motion) -> float:
     """motion_rms_mps of a simulated world (its world and motion sections decide it)."""
-    seeds = np.random.SeedSequence(MOTION_STAT_ENTROPY).generate_state(MOTION_STAT_RUNS)
+    seeds = np.random.SeedSequence(MOTION_STAT_ENTROPY).generate_state(
+        motion_stat_runs(world.n_uavs))
     sw = SimWorld(Scenario(world=world, motion=motion), [int(s) for s in seeds])
     steps = [sw.pos.copy()]
     for t in range(world.epochs):

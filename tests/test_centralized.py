@@ -12,7 +12,13 @@ import fg_refine as fr
 import sim
 from fg_refine.centralized import KINEMATIC_SIGMA_M
 from fg_refine.node import Candidates
-from sim.epoch import SimWorld, motion_rms_mps
+from sim.epoch import (
+    MOTION_STAT_ENTROPY,
+    MOTION_STAT_RUNS,
+    SimWorld,
+    motion_rms_mps,
+    motion_stat_runs,
+)
 from sim.run import CORRELATED_FIX_COST
 
 
@@ -416,6 +422,36 @@ def test_motion_rms_counts_the_walls():
     assert 0.3 < motion_rms_mps(sc) < 0.6
     far = sc.with_(world={"box_m": 1e6}, motion={"speed_clip_mps": 1e3})
     assert abs(motion_rms_mps(far) - 0.2) < 0.01
+
+
+def test_motion_statistic_takes_a_fixed_number_of_tracks(monkeypatch):
+    """The statistic needs UAV tracks, not runs: the published 10 UAVs keep all 200 runs, a
+    bigger swarm takes ceil(2000 / n) of the same seeds (one run of 10,000 UAVs, where 200 had
+    cost 12 GB), and its value is that of all 200 runs to within the sample's error."""
+    assert [motion_stat_runs(n) for n in (1, 10, 15, 1000, 3000, 10**5)] == \
+        [MOTION_STAT_RUNS, MOTION_STAT_RUNS, 134, 2, 1, 1]
+    world = sim.Scenario.paper().with_(world={"n_uavs": 50, "box_m": 80.0, "epochs": 12})
+    seeds = np.random.SeedSequence(MOTION_STAT_ENTROPY).generate_state(MOTION_STAT_RUNS)
+    sw = SimWorld(sim.Scenario(world=world.world, motion=world.motion), [int(s) for s in seeds])
+    steps = [sw.pos.copy()]
+    for t in range(world.world.epochs):
+        sw._move(t)
+        steps.append(sw.pos.copy())
+    sq = (np.diff(np.stack(steps), n=2, axis=0) / world.world.dt_s) ** 2
+    every_run = float(np.sqrt(np.mean(sq)))  # 200 runs x 50 UAVs
+    # the relative standard error of an RMS over the 40 runs' samples (a fifth of these)
+    rel_se = 0.5 * float(np.std(sq) / np.mean(sq)) / math.sqrt(sq.size / 5)
+    made = []
+    real = sim.epoch.SimWorld
+
+    def counted(scenario, run_seeds, *args, **kwargs):
+        made.append(len(run_seeds))
+        return real(scenario, run_seeds, *args, **kwargs)
+
+    monkeypatch.setattr(sim.epoch, "SimWorld", counted)
+    got = motion_rms_mps(world)
+    assert made == [40]
+    assert got != every_run and abs(got / every_run - 1.0) < 4.0 * rel_se
 
 
 # --- the swarm's posterior bound (sim.bound) ---------------------------------------------------
