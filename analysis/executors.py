@@ -216,7 +216,8 @@ class Runner:
         if progress is not None and done_runs:
             progress(done_runs, total)
         served = twins(list(tasks), pending)  # each computed once, reduced for each
-        pending = [k for k in pending if not any(k in s for s in served.values())]
+        reduced_only = {j for twins_of_k in served.values() for j in twins_of_k}
+        pending = [k for k in pending if k not in reduced_only]
         ready = _Groups(groups, len(tasks), on_group, results)
         for k in range(len(tasks)):
             if results[k] is not None:

@@ -621,7 +621,7 @@ class JointSwarm:
         chi2 = np.einsum("bi,bij,bj->b", nu, np.linalg.inv(s + m), nu)
         jumped = fa & ~regime & (chi2 > self._gate)
         if jumped.any():
-            self._reset(jumped, slice(6, 9), s + nu[:, :, None] * nu[:, None, :])
+            self._restart_error(jumped, 0, s + nu[:, :, None] * nu[:, None, :])
             self.suspect |= jumped
         self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa & ~self.suspect)
         self.x, self.p, _ = fix_update(self.x, self.p, own, fpos, fcov, fa & self.suspect,

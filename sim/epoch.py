@@ -399,7 +399,7 @@ def motion_stat_runs(n_uavs: int) -> int:
     """Runs behind a simulated world's motion_rms_mps: ceil(MOTION_STAT_TRACKS / n_uavs), at
     most MOTION_STAT_RUNS (the first of the same seeds, so a swarm of 10 or fewer UAVs uses all
     of them)."""
-    return max(1, min(MOTION_STAT_RUNS, -(-MOTION_STAT_TRACKS // max(1, n_uavs))))
+    return min(MOTION_STAT_RUNS, -(-MOTION_STAT_TRACKS // n_uavs))
 
 
 @functools.lru_cache(maxsize=32)

@@ -383,7 +383,7 @@ def _centralized_config(self, accel_sigma_mps2: float, speed_sigma_mps: float,
 
 
 def _joint_config(self, accel_sigma_mps2: float, speed_sigma_mps: float, links: Links,
-                  speed_limit_mps: float = 3.0):
+                  speed_limit_mps: float):
     """The joint node's models (fg_refine.JointConfig) for preset ``joint``: the platform's
     motion (sim.run derives sigma_a from the world, as for the centre), the world's spread of
     initial speeds, the [links] budget as its slots, and the platform's RMS speed from its
